@@ -1,0 +1,5 @@
+import sys
+
+from dpges.cli import main
+
+sys.exit(main())

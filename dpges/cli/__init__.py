@@ -1,0 +1,90 @@
+"""The ``dpges`` command.
+
+Each sub-command is a config dataclass (its docstrings are the help text) plus a function
+``run(cfg) -> int``.  Modules are imported only when their command runs, so ``dpges --help``
+stays fast (torch takes seconds to import).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import inspect
+import sys
+
+from .args import add_dataclass_arguments, dataclass_from_args
+
+#: command -> (module, config class, run function, one-line summary)
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "demo": ("dpges.cli.demo", "DemoConfig", "run_demo",
+             "the main job: build the built-in scene and run the pipeline on it"),
+    "synth": ("dpges.data.synth", "SynthConfig", "run_synth",
+              "generate the built-in procedural scene (NeRF-Synthetic layout)"),
+    "colmap": ("dpges.data.sfm", "ColmapConfig", "run_colmap",
+               "structure-from-motion on a folder of photos (pycolmap) -> COLMAP scene"),
+    "train": ("dpges.cli.pending", "TrainConfig", "run_pending", "train a DP-GES model (stages A, B, C)"),
+    "eval": ("dpges.cli.pending", "EvalConfig", "run_pending", "evaluate a trained model on its test views"),
+    "render": ("dpges.cli.pending", "RenderConfig", "run_pending", "render a model to images or a video"),
+    "view": ("dpges.cli.pending", "ViewConfig", "run_pending", "open the real-time OpenGL viewer"),
+    "serve": ("dpges.cli.pending", "ServeConfig", "run_pending", "serve the WebGL2 viewer for a model"),
+    "bench": ("dpges.cli.pending", "BenchConfig", "run_pending", "run the benchmarks"),
+    "fetch-weights": ("dpges.eval.lpips_weights", "FetchWeightsConfig", "run_fetch_weights",
+                      "fetch LPIPS backbone weights (AlexNet, VGG16) into the cache"),
+}
+
+
+def _load(name: str):
+    module, cfg_name, fn_name, _ = COMMANDS[name]
+    mod = importlib.import_module(module)
+    return getattr(mod, cfg_name), getattr(mod, fn_name)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser; sub-command configs are imported only for ``only`` (or all with "*")."""
+    parser = argparse.ArgumentParser(
+        prog="dpges",
+        description="DP-GES: depth-peeled Gaussian-enhanced surfels. Train, evaluate and render.",
+    )
+    from dpges import __version__
+
+    parser.add_argument("--version", action="version", version=f"dpges {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, _, _, summary) in COMMANDS.items():
+        if only in (name, "*"):
+            cfg_cls, _ = _load(name)
+            p = sub.add_parser(name, help=summary, description=inspect.cleandoc(cfg_cls.__doc__ or summary),
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+            add_dataclass_arguments(p, cfg_cls)
+        else:
+            sub.add_parser(name, help=summary, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command not in COMMANDS:
+        command = None
+    parser = build_parser(only=command)
+    ns = parser.parse_args(argv)
+    if ns.command is None:
+        parser.print_help()
+        return 0
+    cfg_cls, run = _load(ns.command)
+    cfg = dataclass_from_args(cfg_cls, ns)
+    try:
+        return int(run(cfg) or 0)
+    except KeyboardInterrupt:
+        print("dpges: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        # Our error classes (DatasetError, SceneError, ...) are ValueError/RuntimeError
+        # subclasses with messages written for the user: print them, not a traceback.
+        if getattr(cfg, "debug", False) or __import__("os").environ.get("DPGES_DEBUG"):
+            raise
+        print(f"dpges {ns.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""Dataclass configs as the single source of the CLI, its help text and saved run configs.
+
+A config is a ``@dataclass`` whose fields carry a docstring: a string literal on the line
+after the field (the PEP 257 "attribute docstring" form)::
+
+    @dataclass
+    class SynthConfig:
+        \"\"\"Generate the built-in synthetic scene.\"\"\"   # -> the command's description
+        out_dir: Path
+        \"\"\"Folder to write the scene to.\"\"\"            # -> the help of the positional OUT_DIR
+        width: int = 128
+        \"\"\"Image width in pixels.\"\"\"                   # -> the help of --width
+
+Fields without a default become positional arguments; the others become ``--kebab-case``
+options (the snake_case spelling is accepted too).  ``bool`` fields get ``--x/--no-x``;
+``Literal[...]`` fields get choices; ``Optional[T]`` accepts the word ``none``;
+``tuple[float, ...]`` fields take several values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Map field name -> the string literal that follows it in the class body (and its bases)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            src = textwrap.dedent(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        tree = ast.parse(src)
+        body = next((n.body for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == klass.__name__), [])
+        for node, nxt in zip(body, body[1:] + [None]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(getattr(nxt, "value", None), ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
+                docs[node.target.id] = inspect.cleandoc(nxt.value.value)
+    return docs
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    origin = get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(get_args(tp)) == 2:
+            return args[0], True
+    return tp, False
+
+
+def _converter(tp: Any, optional: bool):
+    def conv(text: str):
+        if optional and text.lower() == "none":
+            return None
+        return tp(text)
+
+    conv.__name__ = getattr(tp, "__name__", "value")
+    return conv
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
+    """Add one argument per field of the dataclass ``cls`` to ``parser``."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init or f.name.startswith("_"):
+            continue
+        tp, optional = _unwrap_optional(hints[f.name])
+        has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+        )
+        help_text = docs.get(f.name, "")
+        kw: dict[str, Any] = {"help": help_text}
+        origin = get_origin(tp)
+        if tp is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif origin is Literal:
+            choices = list(get_args(tp))
+            kw["choices"] = choices
+            kw["type"] = type(choices[0])
+        elif origin in (tuple, list):
+            inner = get_args(tp)[0] if get_args(tp) else str
+            kw["type"] = inner
+            kw["nargs"] = "+"
+        elif tp in (int, float, str, Path):
+            kw["type"] = _converter(tp, optional)
+        else:
+            raise TypeError(f"{cls.__name__}.{f.name}: unsupported config type {tp!r}")
+        if has_default:
+            kw["default"] = default
+            if kw["help"] is not None and default is not None and tp is not bool:
+                kw["help"] = f"{help_text} (default: {_fmt(default)})"
+            elif tp is bool:
+                kw["help"] = f"{help_text} (default: {'on' if default else 'off'})"
+            names = [f"--{f.name.replace('_', '-')}"]
+            if "_" in f.name:
+                names.append(f"--{f.name}")
+            parser.add_argument(*names, dest=f.name, **kw)
+        else:
+            kw.pop("default", None)
+            parser.add_argument(f.name, metavar=f.name.upper(), **kw)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, (tuple, list)):
+        return " ".join(str(v) for v in value)
+    return str(value)
+
+
+def dataclass_from_args(cls: type, ns: argparse.Namespace):
+    """Build ``cls`` from a parsed namespace (tuple fields converted back to tuples)."""
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if not f.init or not hasattr(ns, f.name):
+            continue
+        v = getattr(ns, f.name)
+        tp, _ = _unwrap_optional(hints[f.name])
+        if get_origin(tp) is tuple and isinstance(v, list):
+            v = tuple(v)
+        values[f.name] = v
+    return cls(**values)
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a config (Paths as strings), for saving run configs."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            v = config_to_dict(v)
+        elif isinstance(v, Path):
+            v = str(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[f.name] = v
+    return out

@@ -1,0 +1,77 @@
+"""Commands whose implementation is tracked in open issues.
+
+They already have their final names and arguments so scripts and docs can be written
+against them; running one says which issue delivers it and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class TrainConfig:
+    """Train DP-GES on a dataset folder (NeRF-Synthetic or COLMAP layout): stage A (2DGS ->
+    surfels), stage B (Gaussian-kernel MCMC -> Gaussians), stage C (joint DP-GES)."""
+
+    data: Path
+    """Dataset folder (auto-detected layout)."""
+    out: Path
+    """Output folder for the run (config, checkpoints, model.ply, logs)."""
+    _issue: int = 4
+
+
+@dataclass
+class EvalConfig:
+    """Render the test views of a trained run and write metrics.json."""
+
+    run_dir: Path
+    """A training output folder."""
+    _issue: int = 4
+
+
+@dataclass
+class RenderConfig:
+    """Render a model from given cameras or an orbit path to PNG / MP4 / GIF."""
+
+    model: Path
+    """model.ply or a training output folder."""
+    out: Path
+    """Output file or folder."""
+    _issue: int = 4
+
+
+@dataclass
+class ViewConfig:
+    """Open the real-time OpenGL viewer on a model."""
+
+    model: Path
+    """model.ply or a training output folder."""
+    _issue: int = 0
+
+
+@dataclass
+class ServeConfig:
+    """Serve the WebGL2 viewer for a model on localhost."""
+
+    model: Path
+    """model.ply or a training output folder."""
+    port: int = 8080
+    """TCP port on 127.0.0.1."""
+    _issue: int = 0
+
+
+@dataclass
+class BenchConfig:
+    """Run the benchmarks (kernels, training, rendering) and write JSON results."""
+
+    _issue: int = 3
+
+
+def run_pending(cfg) -> int:
+    name = type(cfg).__name__.removesuffix("Config").lower()
+    where = f"issue {cfg._issue}" if cfg._issue else "a later issue"
+    print(f"dpges {name}: not implemented yet (tracked in {where}).", file=sys.stderr)
+    return 2

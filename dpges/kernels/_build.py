@@ -1,0 +1,136 @@
+"""Building and loading the compiled C++ kernels, and choosing a backend.
+
+Every op in :mod:`dpges.kernels` has a pure-PyTorch reference and a compiled C++17/OpenMP
+kernel.  The compiled kernels are built on first use with ``torch.utils.cpp_extension.load``
+(JIT, ninja) and cached by torch under ``$TORCH_EXTENSIONS_DIR`` (default
+``~/.cache/torch_extensions``), so only the first call in a fresh environment pays the
+~30-60 s compile.  If compilation is impossible (no compiler, no ninja), ``backend="auto"``
+falls back to the reference with one warning; ``backend="cpp"`` raises.
+
+Backend selection (``resolve_backend``):
+
+* ``"torch"`` — always the reference.
+* ``"cpp"``   — the compiled kernel; error if unavailable or tensors are not on the CPU.
+* ``"auto"``  — the compiled kernel for CPU tensors, the reference otherwise (CUDA tensors use
+  the device-agnostic reference until CUDA launchers exist).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+CSRC = Path(__file__).resolve().parent / "csrc"
+
+#: Flags measured on these machines (PLATFORM-NOTES): -O3 -march=native plus the fast-math
+#: subset that lets gcc vectorise expf via libmvec.  Full -ffast-math is avoided so NaN checks
+#: keep working; inputs are validated in Python before the hot loop anyway.
+CXX_FLAGS = [
+    "-O3",
+    "-std=c++17",
+    "-fopenmp",
+    "-fno-math-errno",
+    "-fno-trapping-math",
+    "-ffp-contract=fast",
+]
+if os.environ.get("DPGES_NO_NATIVE", "0") != "1":
+    CXX_FLAGS.append("-march=native")
+LD_FLAGS = ["-fopenmp"]
+
+_lock = threading.Lock()
+_loaded: dict[str, object] = {}
+_failed: dict[str, str] = {}
+
+
+class KernelBuildError(RuntimeError):
+    """The compiled kernel could not be built or loaded."""
+
+
+def load_extension(name: str, sources: list[str]):
+    """Build (once) and import the C++ extension ``name`` from files in ``kernels/csrc``.
+
+    Args:
+        name: extension module name, e.g. ``"dpges_peel"``; one name per source set.
+        sources: file names relative to ``kernels/csrc``.
+    Returns:
+        the imported extension module.
+    Raises:
+        KernelBuildError: with the compiler's message if the build fails.
+    """
+    with _lock:
+        if name in _loaded:
+            return _loaded[name]
+        if name in _failed:
+            raise KernelBuildError(_failed[name])
+        from torch.utils import cpp_extension
+
+        paths = [str(CSRC / s) for s in sources]
+        build_dir = None
+        if os.environ.get("DPGES_BUILD_DIR"):
+            build_dir = Path(os.environ["DPGES_BUILD_DIR"]) / name
+            build_dir.mkdir(parents=True, exist_ok=True)
+        marker = Path(cpp_extension._get_build_directory(name, verbose=False)) if build_dir is None else build_dir
+        if not (marker / f"{name}.so").exists():
+            print(
+                f"dpges: compiling the C++ kernel '{name}' (first use only, ~30-60 s)...",
+                file=sys.stderr,
+                flush=True,
+            )
+        try:
+            mod = cpp_extension.load(
+                name=name,
+                sources=paths,
+                extra_cflags=CXX_FLAGS,
+                extra_ldflags=LD_FLAGS,
+                extra_include_paths=[str(CSRC)],
+                build_directory=str(build_dir) if build_dir else None,
+                verbose=os.environ.get("DPGES_VERBOSE_BUILD", "0") == "1",
+            )
+        except Exception as exc:  # compiler missing, ninja missing, compile error
+            msg = f"building C++ kernel '{name}' failed: {exc}"
+            _failed[name] = msg
+            raise KernelBuildError(msg) from exc
+        _loaded[name] = mod
+        return mod
+
+
+_warned: set[str] = set()
+
+
+def resolve_backend(backend: str, *tensors: torch.Tensor, ext: tuple[str, list[str]] | None = None):
+    """Decide which implementation runs.
+
+    Args:
+        backend: ``"auto"``, ``"cpp"`` or ``"torch"``.
+        tensors: the op's input tensors (their device decides ``auto``).
+        ext: ``(name, sources)`` of the compiled extension for this op.
+    Returns:
+        ``(kind, module)``: ``("cpp", extension_module)`` or ``("torch", None)``.
+    """
+    if backend not in ("auto", "cpp", "torch"):
+        raise ValueError(f"backend must be 'auto', 'cpp' or 'torch', got {backend!r}")
+    if backend == "torch" or ext is None:
+        if backend == "cpp":
+            raise KernelBuildError("this op has no compiled kernel")
+        return "torch", None
+    on_cpu = all(t.device.type == "cpu" for t in tensors if isinstance(t, torch.Tensor))
+    if backend == "auto" and not on_cpu:
+        return "torch", None
+    if backend == "cpp" and not on_cpu:
+        raise KernelBuildError("the compiled kernels run on CPU tensors only; use backend='torch' or 'auto'")
+    if os.environ.get("DPGES_BACKEND") == "torch" and backend == "auto":
+        return "torch", None
+    try:
+        return "cpp", load_extension(*ext)
+    except KernelBuildError as exc:
+        if backend == "cpp":
+            raise
+        if ext[0] not in _warned:
+            _warned.add(ext[0])
+            warnings.warn(f"{exc}; falling back to the PyTorch reference (slow)", RuntimeWarning, stacklevel=3)
+        return "torch", None

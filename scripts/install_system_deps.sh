@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# System packages dpges needs on Debian/Ubuntu:
+#   libegl1 libgl1   headless OpenGL through Mesa (EGL), for `dpges synth` and the renderer
+#   g++              compiles the C++ kernels on first use (torch.utils.cpp_extension)
+# As root this installs them with apt-get; otherwise it prints the command to run.
+set -euo pipefail
+pkgs=(libegl1 libgl1 g++)
+missing=()
+for p in "${pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -eq 0 ]; then
+  exit 0
+fi
+if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+  echo "== installing system packages: ${missing[*]}"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq
+  apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+else
+  echo "dpges needs these system packages: ${missing[*]}" >&2
+  echo "install them with:  sudo apt-get install -y --no-install-recommends ${missing[*]}" >&2
+  exit 1
+fi
