@@ -1,0 +1,1 @@
+"""dpges.render — the real-time OpenGL/WebGL2 renderer (layer 5; later issue)."""

@@ -1,0 +1,1 @@
+"""dpges.train — stages A/B/C, losses, densification, schedules, checkpoints (layer 4)."""

@@ -1,0 +1,148 @@
+"""The training configuration: one flat dataclass, presets, and variant switches (spec §8).
+
+Fields left at ``None`` are filled from the preset (``resolve``); the resolved config is what a
+run saves to ``OUT/config.json`` and what ``--resume`` checks against.
+
+Presets:
+
+* ``paper`` — the paper's schedule for a GPU: stage A 20k, stage B 20k, stage C 25k
+  iterations, primitive budget per dataset (spec §8.2 table; 150k for NeRF-Synthetic).
+* ``cpu``   — the same pipeline scaled to 2 CPU cores (fewer iterations, smaller budget).
+
+Modes (the paper's variants, spec §8.4):
+
+* ``full`` — DP-GES Full: SB colour, MCMC Gaussians (stage B), splitting, KNN ε.
+* ``base`` — DP-GES Base: SH colour, GES densification (Gaussians = leftover 2DGS splats).
+* ``ges``  — the GES baseline the method is compared against: w = 255, 1 layer, no
+  transmittance gradient, SH colour, GES densification.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+PRESETS: dict[str, dict] = {
+    "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
+                  densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
+                  prune_surfels_every=1_000, sh_degree=3),
+    "cpu": dict(iters_a=3_000, iters_b=3_000, iters_c=3_000, budget=60_000, checkpoint_every=500,
+                densify_until_a=2_200, eps_recompute_at=600, split_every=500, add_every=250,
+                prune_surfels_every=250, sh_degree=3),
+    "tiny": dict(iters_a=120, iters_b=120, iters_c=120, budget=4_000, checkpoint_every=60,
+                 densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
+                 prune_surfels_every=40, sh_degree=1),
+}
+
+MODES: dict[str, dict] = {
+    "full": dict(colour="sb", gaussian_init="mcmc", num_layers=3, rim_weight=30.0, trans_grad=True, split=True,
+                 eps_smooth=True),
+    "base": dict(colour="sh", gaussian_init="ges", num_layers=3, rim_weight=30.0, trans_grad=True, split=True,
+                 eps_smooth=True),
+    "ges": dict(colour="sh", gaussian_init="ges", num_layers=1, rim_weight=255.0, trans_grad=False, split=False,
+                eps_smooth=False),
+}
+
+
+@dataclass
+class TrainConfig:
+    """Train DP-GES on a dataset folder (NeRF-Synthetic or COLMAP layout, auto-detected):
+    stage A (2DGS -> surfels), stage B (Gaussian-kernel MCMC -> Gaussians), stage C (joint
+    DP-GES with depth peeling).  Writes OUT/config.json, checkpoints, model.ply and a JSON-lines
+    log; --resume continues an interrupted run."""
+
+    data: Path
+    """Dataset folder (NeRF-Synthetic transforms_*.json, or COLMAP images/ + sparse/0)."""
+    out: Path
+    """Output folder of the run."""
+    preset: Literal["cpu", "paper", "tiny"] = "cpu"
+    """Iteration counts and budgets: cpu (2 CPU cores), paper (the paper's, for a GPU), tiny (tests)."""
+    mode: Literal["full", "base", "ges"] = "full"
+    """Method variant: full (DP-GES Full), base (SH colour, GES densification), ges (GES baseline)."""
+    resume: bool = False
+    """Continue the run in OUT from its last checkpoint (the configuration must match)."""
+    downscale: int = 1
+    """Divide image sizes by this factor when loading."""
+    background: Optional[str] = None
+    """Background colour: white or black (default: the dataset's, white for NeRF-Synthetic)."""
+    iters_a: Optional[int] = None
+    """Stage A (2DGS) iterations (default: preset)."""
+    iters_b: Optional[int] = None
+    """Stage B (MCMC Gaussians) iterations (default: preset)."""
+    iters_c: Optional[int] = None
+    """Stage C (joint) iterations (default: preset)."""
+    budget: Optional[int] = None
+    """Primitive budget N_target = surfels + Gaussians (default: preset)."""
+    num_layers: Optional[int] = None
+    """Peeled surfel layers, 1-4 (default: mode; 3)."""
+    rim_weight: Optional[float] = None
+    """Surfel opacity modulation w in alpha = min(1, w G) (default: mode; 30)."""
+    trans_grad: Optional[bool] = None
+    """Let the Gaussian pass send gradients to surfel geometry through the transmittance."""
+    split: Optional[bool] = None
+    """Split Gaussians larger than twice the local surfel margin every split_every iterations."""
+    eps_smooth: Optional[bool] = None
+    """KNN-median smoothing of the depth margin (off: raw 2(s_u + s_v))."""
+    eps_factor: float = 2.0
+    """Margin constant c in eps = c (s_u + s_v) (spec A7)."""
+    colour: Optional[Literal["sb", "sh"]] = None
+    """Colour model: sb (spherical beta, 2 lobes) or sh (degree 3) (default: mode)."""
+    gaussian_init: Optional[Literal["mcmc", "ges"]] = None
+    """Gaussians from stage B MCMC, or from the leftover 2DGS splats as GES does (default: mode)."""
+    lambda_s: float = 0.01
+    """Weight of L_s (surfel-only L1)."""
+    lambda_scale: Optional[float] = None
+    """Weight of L_scale (default: 1e-5 bounded / 5e-5 unbounded scenes)."""
+    lambda_t: float = 0.08
+    """Weight of L_t (transmittance)."""
+    geo: bool = False
+    """Add the geometry regulariser L_geo (depth/normal against the cached stage-A maps)."""
+    sh_degree: Optional[int] = None
+    """Maximum SH degree (default: preset)."""
+    checkpoint_every: Optional[int] = None
+    """Write a checkpoint every N iterations (and at every stage end)."""
+    densify_until_a: Optional[int] = None
+    """Stage A densifies until this iteration."""
+    eps_recompute_at: Optional[int] = None
+    """Stage C iteration at which eps is recomputed (spec §6)."""
+    split_every: Optional[int] = None
+    """Stage C large-Gaussian split interval."""
+    add_every: Optional[int] = None
+    """Stage C error-driven Gaussian addition interval."""
+    prune_surfels_every: Optional[int] = None
+    """Stage C surfel pruning interval."""
+    seed: int = 0
+    """Random seed."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device (auto: cuda if available)."""
+    backend: Literal["auto", "cpp", "torch"] = "auto"
+    """Rasterizer implementation (auto: compiled C++ on CPU, reference on GPU)."""
+    threads: int = 0
+    """CPU threads (0: all cores)."""
+    log_every: int = 20
+    """Write a log line every N iterations."""
+
+    def resolve(self, bounded: bool | None = None) -> "TrainConfig":
+        """A copy with every ``None`` filled from the preset, the mode and the dataset."""
+        values = dataclasses.asdict(self)
+        for src in (PRESETS[self.preset], MODES[self.mode]):
+            for k, v in src.items():
+                if values.get(k) is None:
+                    values[k] = v
+        if values["lambda_scale"] is None:
+            values["lambda_scale"] = 1e-5 if (bounded is None or bounded) else 5e-5
+        cfg = TrainConfig(**values)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.num_layers is not None and not 1 <= self.num_layers <= 4:
+            raise ValueError(f"--num-layers must be 1..4, got {self.num_layers}")
+        if self.rim_weight is not None and self.rim_weight <= 0:
+            raise ValueError(f"--rim-weight must be > 0, got {self.rim_weight}")
+        for name in ("iters_a", "iters_b", "iters_c", "budget"):
+            v = getattr(self, name)
+            if v is not None and v < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")

@@ -1,0 +1,135 @@
+"""Unit tests of the training building blocks against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dpges.scene.margin import compute_margin, initial_margin, knn_median_margin, mean_margin_near
+from dpges.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from dpges.train.config import TrainConfig
+from dpges.train.losses import rgb_loss, surfel_scale_loss, transmittance_loss
+from dpges.train.optim import ParamStore
+
+
+def test_initial_margin_is_two_times_scale_sum():
+    s = torch.tensor([[0.1, 0.2], [1.0, 3.0]])
+    assert torch.allclose(initial_margin(s), torch.tensor([0.6, 8.0]))
+    assert torch.allclose(initial_margin(s, factor=1.75), torch.tensor([0.525, 7.0]))
+
+
+def test_knn_median_margin_hand_example():
+    # Two clusters far apart: 3 surfels at x=0,1,2.5 (eps 1, 5, 3) and one at x=100 (eps 50).
+    means = torch.tensor([[0.0, 0, 0], [1, 0, 0], [2.5, 0, 0], [100, 0, 0]])
+    eps0 = torch.tensor([1.0, 5.0, 3.0, 50.0])
+    # k=3 includes self: surfel 0 -> {0,1,2} -> median(1,5,3)=3; surfel 3 -> {3,2,1} -> median(50,3,5)=5
+    out = knn_median_margin(means, eps0, k=3)
+    assert out.tolist() == [3.0, 3.0, 3.0, 5.0]
+    # k=2 (even count): torch.median takes the lower middle value; surfel 0 -> {0,1} -> min(1,5)=1,
+    # surfel 1 -> {1,0} -> 1, surfel 2 -> {2,1} -> min(3,5)=3, surfel 3 -> {3,2} -> min(50,3)=3
+    out2 = knn_median_margin(means, eps0, k=2)
+    assert out2.tolist() == [1.0, 1.0, 3.0, 3.0]
+
+
+def test_compute_margin_raw_vs_smooth_and_k_clamped():
+    means = torch.randn(5, 3)
+    scales = torch.rand(5, 2) + 0.1
+    raw = compute_margin(means, scales, smooth=False)
+    assert torch.allclose(raw, 2 * scales.sum(1))
+    # k larger than N: every surfel sees all 5 -> all get the same median
+    sm = compute_margin(means, scales, k=16)
+    assert torch.allclose(sm, sm[0].expand(5))
+    assert sm[0] == raw.median()
+
+
+def test_mean_margin_near():
+    surf = torch.tensor([[0.0, 0, 0], [1, 0, 0], [10, 0, 0]])
+    eps = torch.tensor([2.0, 4.0, 100.0])
+    q = torch.tensor([[0.4, 0, 0], [9.0, 0, 0]])
+    out = mean_margin_near(q, surf, eps, k=2)
+    assert out.tolist() == [3.0, 52.0]
+    assert torch.isinf(mean_margin_near(q, surf[:0], eps[:0])).all()
+
+
+def test_scale_loss_hand_value():
+    ls = torch.log(torch.tensor([[1.0, 4.0], [9.0, 1.0]]))
+    # sqrt(1*4)=2, sqrt(9*1)=3 -> mean 2.5
+    assert math.isclose(surfel_scale_loss(ls).item(), 2.5, rel_tol=1e-6)
+    assert surfel_scale_loss(torch.zeros(0, 2)).item() == 0.0
+
+
+def test_transmittance_loss_mask_and_value():
+    t = torch.tensor([[0.5, 0.0], [1.0, 0.2]])
+    n = torch.tensor([[2, 3], [1, 1]])
+    # masked pixels: (0,0): (1-.5)^2 = .25 ; (0,1): (1-0)^2 = 1 ; others masked out -> sum 1.25 / 4
+    assert math.isclose(transmittance_loss(t, n).item(), 1.25 / 4, rel_tol=1e-6)
+    t.requires_grad_(True)
+    transmittance_loss(t, n).backward()
+    # d/dT of (1-T)^2/4 = -2(1-T)/4 on masked pixels, 0 elsewhere
+    assert torch.allclose(t.grad, torch.tensor([[-0.25, -0.5], [0.0, 0.0]]))
+
+
+def test_rgb_loss_identical_zero_and_l1_part():
+    img = torch.rand(16, 16, 3)
+    assert rgb_loss(img, img).item() == pytest.approx(0.0, abs=1e-6)
+    gt = img.clone()
+    shifted = (img + 0.1)
+    # pure L1 part (lambda 0): 0.1
+    assert rgb_loss(shifted, gt, lambda_dssim=0.0).item() == pytest.approx(0.1, rel=1e-5)
+
+
+def test_param_store_append_keep_reset_and_roundtrip(tmp_path):
+    store = ParamStore({"g.means": torch.zeros(3, 3), "g.opacity": torch.zeros(3), "s.eps": torch.ones(2)},
+                       {"g.means": 0.1, "g.opacity": 0.2})
+    loss = (store["g.means"] * torch.arange(3.0)[:, None]).sum() + store["g.opacity"].sum()
+    loss.backward()
+    store.step()
+    m_before = store.optimizer.state[store["g.means"]]["exp_avg"].clone()
+    store.append("g", {"means": torch.ones(2, 3), "opacity": torch.ones(2)})
+    assert store["g.means"].shape == (5, 3) and store["g.means"].requires_grad
+    st = store.optimizer.state[store["g.means"]]
+    assert torch.equal(st["exp_avg"][:3], m_before) and torch.equal(st["exp_avg"][3:], torch.zeros(2, 3))
+    keep = torch.tensor([True, False, True, True, False])
+    store.keep("g", keep)
+    assert store["g.means"].shape == (3, 3)
+    assert torch.equal(store.optimizer.state[store["g.means"]]["exp_avg"][:2], m_before[[0, 2]])
+    store.reset_moments("g", torch.tensor([1]))
+    assert store.optimizer.state[store["g.means"]]["exp_avg"][1].abs().sum() == 0
+    assert not store["s.eps"].requires_grad  # not optimised
+    # the optimiser still steps the resized tensors
+    (store["g.means"].sum()).backward()
+    store.step()
+    save_checkpoint(tmp_path / "c.pt", {"store": store.state_dict()})
+    back = ParamStore.from_state_dict(load_checkpoint(tmp_path / "c.pt")["store"])
+    assert torch.equal(back["g.means"], store["g.means"])
+    assert torch.equal(back.optimizer.state[back["g.means"]]["exp_avg_sq"],
+                       store.optimizer.state[store["g.means"]]["exp_avg_sq"])
+    assert back.get_lr("g.opacity") == pytest.approx(0.2)
+
+
+def test_checkpoint_atomic_and_errors(tmp_path):
+    p = tmp_path / "ckpt.pt"
+    save_checkpoint(p, {"a": torch.arange(3)})
+    save_checkpoint(p, {"a": torch.arange(4)})
+    assert load_checkpoint(p)["a"].tolist() == [0, 1, 2, 3]
+    assert [f.name for f in tmp_path.iterdir()] == ["ckpt.pt"]  # no temp files left
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_config_resolve_presets_and_modes():
+    cfg = TrainConfig(data="d", out="o").resolve(bounded=True)
+    assert cfg.iters_c == 3000 and cfg.colour == "sb" and cfg.num_layers == 3 and cfg.lambda_scale == 1e-5
+    ges = TrainConfig(data="d", out="o", mode="ges").resolve(bounded=False)
+    assert ges.rim_weight == 255.0 and ges.num_layers == 1 and ges.trans_grad is False and ges.colour == "sh"
+    assert ges.lambda_scale == 5e-5
+    # explicit flags beat the mode
+    cfg2 = TrainConfig(data="d", out="o", mode="ges", num_layers=2).resolve()
+    assert cfg2.num_layers == 2
+    with pytest.raises(ValueError, match="num-layers"):
+        TrainConfig(data="d", out="o", num_layers=5).resolve()
