@@ -11,7 +11,7 @@ from typing import Literal, Optional
 import pytest
 
 from dpges.cli import COMMANDS, main
-from dpges.cli.args import add_dataclass_arguments, config_to_dict, dataclass_from_args, field_docs
+from dpges.configs import add_dataclass_arguments, config_to_dict, dataclass_from_args, field_docs
 
 EXPECTED = {"synth", "colmap", "train", "eval", "render", "view", "serve", "bench", "demo", "fetch-weights"}
 
@@ -35,9 +35,9 @@ def test_top_level_help_lists_commands():
         assert name in out
 
 
-def test_pending_command_says_which_issue(capsys):
-    assert main(["train", "some/data", "some/out"]) == 2
-    assert "issue 4" in capsys.readouterr().err
+def test_pending_command_says_it_is_pending(capsys):
+    assert main(["view", "some/model.ply"]) == 2
+    assert "not implemented yet" in capsys.readouterr().err
 
 
 @dataclass

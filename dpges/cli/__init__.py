@@ -12,7 +12,7 @@ import importlib
 import inspect
 import sys
 
-from .args import add_dataclass_arguments, dataclass_from_args
+from dpges.configs import add_dataclass_arguments, dataclass_from_args
 
 #: command -> (module, config class, run function, one-line summary)
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
@@ -22,9 +22,9 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
               "generate the built-in procedural scene (NeRF-Synthetic layout)"),
     "colmap": ("dpges.data.sfm", "ColmapConfig", "run_colmap",
                "structure-from-motion on a folder of photos (pycolmap) -> COLMAP scene"),
-    "train": ("dpges.cli.pending", "TrainConfig", "run_pending", "train a DP-GES model (stages A, B, C)"),
-    "eval": ("dpges.cli.pending", "EvalConfig", "run_pending", "evaluate a trained model on its test views"),
-    "render": ("dpges.cli.pending", "RenderConfig", "run_pending", "render a model to images or a video"),
+    "train": ("dpges.train.pipeline", "TrainConfig", "run_train", "train a DP-GES model (stages A, B, C)"),
+    "eval": ("dpges.eval.evaluate", "EvalConfig", "run_eval", "evaluate a trained model on its test views"),
+    "render": ("dpges.render.offline", "RenderConfig", "run_render", "render a model to images or a video"),
     "view": ("dpges.cli.pending", "ViewConfig", "run_pending", "open the real-time OpenGL viewer"),
     "serve": ("dpges.cli.pending", "ServeConfig", "run_pending", "serve the WebGL2 viewer for a model"),
     "bench": ("dpges.cli.pending", "BenchConfig", "run_pending", "run the benchmarks"),

@@ -1,8 +1,11 @@
 """``dpges demo``: the README's main job on the built-in default scene.
 
-Today it generates the procedural scene, reads it back through the same dataset reader a
-user's data goes through, and prints what the scene contains.  The training issue extends it
-to train with the ``cpu`` preset, evaluate and print a summary table.
+1. ``dpges synth``: generate the procedural scene (OpenGL, headless).
+2. ``dpges train`` with the ``cpu`` preset (stages A, B, C).
+3. ``dpges eval``: render the test views, compute the metrics.
+4. Print a summary table and how to look at the result.
+
+Re-running with the same OUT_DIR resumes an interrupted demo (the scene is kept).
 """
 
 from __future__ import annotations
@@ -10,14 +13,16 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 
 @dataclass
 class DemoConfig:
-    """Build the built-in synthetic scene, load it as a dataset and summarise it."""
+    """The main job: build the built-in synthetic scene, train DP-GES on it with the cpu preset,
+    evaluate on its test views and print a summary (about 10 minutes on 2 CPU cores)."""
 
     out_dir: Path = Path("dpges-demo")
-    """Folder for everything the demo writes (the scene goes to OUT_DIR/scene)."""
+    """Folder for everything the demo writes: OUT_DIR/scene (data) and OUT_DIR/run (training run)."""
     width: int = 128
     """Image width and height of the generated scene, in pixels."""
     num_train: int = 40
@@ -25,41 +30,43 @@ class DemoConfig:
     num_test: int = 10
     """Number of test views."""
     seed: int = 0
-    """Random seed of the scene generator."""
+    """Random seed of the scene generator and of training."""
+    preset: Literal["cpu", "paper", "tiny"] = "cpu"
+    """Training preset (tiny: a one-minute smoke run)."""
 
 
 def run_demo(cfg: DemoConfig) -> int:
     from dpges.data.dataset import load_dataset
     from dpges.data.synth import SynthConfig, generate_scene
+    from dpges.eval.evaluate import EvalConfig, evaluate, format_summary
+    from dpges.train.config import TrainConfig
+    from dpges.train.pipeline import train
 
     t0 = time.perf_counter()
-    scene_dir = Path(cfg.out_dir) / "scene"
-    print(f"[1/2] generating the built-in scene in {scene_dir} ...", flush=True)
-    generate_scene(
-        SynthConfig(
-            out_dir=scene_dir, width=cfg.width, height=cfg.width, num_train=cfg.num_train,
-            num_test=cfg.num_test, seed=cfg.seed, overwrite=True,
-        )
-    )
-    print("[2/2] reading it back with the dataset reader ...", flush=True)
-    data = load_dataset(scene_dir)
-    cam = data.train[0].camera
-    img = data.image(data.train[0])
-    rows = [
-        ("layout", data.kind),
-        ("train / test views", f"{len(data.train)} / {len(data.test)}"),
-        ("image size", f"{cam.width} x {cam.height}"),
-        ("focal (px)", f"{cam.fx:.2f}"),
-        ("background", str(tuple(round(c, 3) for c in data.background))),
-        ("initial points", f"{len(data.points)}"),
-        ("scene extent", f"{data.scene_extent:.3f}"),
-        ("first image mean RGB", ", ".join(f"{v:.3f}" for v in img.reshape(-1, 3).mean(0).tolist())),
-        ("time", f"{time.perf_counter() - t0:.1f} s"),
-    ]
-    width = max(len(k) for k, _ in rows)
+    out = Path(cfg.out_dir)
+    scene_dir, run_dir = out / "scene", out / "run"
+    if not (scene_dir / "transforms_train.json").exists():
+        print(f"[1/3] generating the built-in scene in {scene_dir} ...", flush=True)
+        generate_scene(SynthConfig(out_dir=scene_dir, width=cfg.width, height=cfg.width, num_train=cfg.num_train,
+                                   num_test=cfg.num_test, seed=cfg.seed, overwrite=True))
+    else:
+        print(f"[1/3] using the scene already in {scene_dir}", flush=True)
+    data = load_dataset(scene_dir, num_random_points=0)
+    print(f"      {len(data.train)} train / {len(data.test)} test views, "
+          f"{data.train[0].camera.width}x{data.train[0].camera.height}, {len(data.points)} initial points")
+    resume = (run_dir / "config.json").exists()
+    print(f"[2/3] training ({cfg.preset} preset){' — resuming' if resume else ''} into {run_dir} ...", flush=True)
+    summary = train(TrainConfig(data=scene_dir, out=run_dir, preset=cfg.preset, seed=cfg.seed, resume=resume))
+    if not summary["finished"]:
+        print(f"training stopped; run `dpges demo --out-dir {out}` again to resume")
+        return 130
+    print("[3/3] evaluating on the test views ...", flush=True)
+    r = evaluate(EvalConfig(run_dir=run_dir))
     print()
-    for k, v in rows:
-        print(f"  {k:<{width}}  {v}")
+    print(format_summary(r))
+    print(f"  {'total time':<19}  {time.perf_counter() - t0:.0f} s")
     print()
-    print(f"Scene written to {scene_dir}. Training on it arrives with `dpges train` (issue 4).")
+    print(f"Renders, ground truth and error images: {run_dir / 'eval'}")
+    print(f"Model (GES-compatible PLY): {run_dir / 'model.ply'}")
+    print(f"An orbit video: dpges render {run_dir} {out / 'orbit.gif'}")
     return 0

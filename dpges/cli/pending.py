@@ -12,38 +12,6 @@ from pathlib import Path
 
 
 @dataclass
-class TrainConfig:
-    """Train DP-GES on a dataset folder (NeRF-Synthetic or COLMAP layout): stage A (2DGS ->
-    surfels), stage B (Gaussian-kernel MCMC -> Gaussians), stage C (joint DP-GES)."""
-
-    data: Path
-    """Dataset folder (auto-detected layout)."""
-    out: Path
-    """Output folder for the run (config, checkpoints, model.ply, logs)."""
-    _issue: int = 4
-
-
-@dataclass
-class EvalConfig:
-    """Render the test views of a trained run and write metrics.json."""
-
-    run_dir: Path
-    """A training output folder."""
-    _issue: int = 4
-
-
-@dataclass
-class RenderConfig:
-    """Render a model from given cameras or an orbit path to PNG / MP4 / GIF."""
-
-    model: Path
-    """model.ply or a training output folder."""
-    out: Path
-    """Output file or folder."""
-    _issue: int = 4
-
-
-@dataclass
 class ViewConfig:
     """Open the real-time OpenGL viewer on a model."""
 

@@ -26,12 +26,15 @@ from typing import Literal, Optional
 
 PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
+                  init_points=100_000, cap_a=1_000_000,
                   densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
                   prune_surfels_every=1_000, sh_degree=3),
     "cpu": dict(iters_a=3_000, iters_b=3_000, iters_c=3_000, budget=60_000, checkpoint_every=500,
+                init_points=20_000, cap_a=30_000,
                 densify_until_a=2_200, eps_recompute_at=600, split_every=500, add_every=250,
                 prune_surfels_every=250, sh_degree=3),
     "tiny": dict(iters_a=120, iters_b=120, iters_c=120, budget=4_000, checkpoint_every=60,
+                 init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
                  prune_surfels_every=40, sh_degree=1),
 }
@@ -75,6 +78,10 @@ class TrainConfig:
     """Stage C (joint) iterations (default: preset)."""
     budget: Optional[int] = None
     """Primitive budget N_target = surfels + Gaussians (default: preset)."""
+    init_points: Optional[int] = None
+    """Random initial points for NeRF-Synthetic scenes without a point cloud (default: preset)."""
+    cap_a: Optional[int] = None
+    """Stage A (2DGS) densification stops growing beyond this many splats (default: preset)."""
     num_layers: Optional[int] = None
     """Peeled surfel layers, 1-4 (default: mode; 3)."""
     rim_weight: Optional[float] = None

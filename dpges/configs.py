@@ -109,7 +109,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             elif tp is bool:
                 kw["help"] = f"{help_text} (default: {'on' if default else 'off'})"
             names = [f"--{f.name.replace('_', '-')}"]
-            if "_" in f.name:
+            if "_" in f.name and tp is not bool:
                 names.append(f"--{f.name}")
             parser.add_argument(*names, dest=f.name, **kw)
         else:

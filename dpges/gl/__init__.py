@@ -1,0 +1,1 @@
+"""OpenGL context creation shared by everything that draws with moderngl."""
