@@ -43,8 +43,8 @@ __all__ = [
     "sh_degree_from_coeffs",
 ]
 
-SH_C0 = 0.28209479177387814
-"""Y_00 = 1 / (2 sqrt(pi)): the degree-0 real spherical harmonic."""
+from dpges.kernels.colour import SH_C0, rgb_to_sh, sh_to_rgb  # noqa: E402  (one copy of the SH constants)
+from dpges.kernels.projection import quat_to_rotmat as _kernel_quat_to_rotmat  # noqa: E402
 
 MAX_SH_DEGREE = 3
 """Highest SH degree the GES file layout (45 ``f_rest`` values) can hold."""
@@ -62,16 +62,6 @@ class SceneError(ValueError):
 # --------------------------------------------------------------------------------------
 # small maths helpers
 # --------------------------------------------------------------------------------------
-
-
-def rgb_to_sh(rgb: Tensor | float) -> Tensor | float:
-    """DC SH coefficient that reproduces colour ``rgb``: (rgb - 0.5) / C0."""
-    return (rgb - 0.5) / SH_C0
-
-
-def sh_to_rgb(sh: Tensor | float) -> Tensor | float:
-    """Colour of a DC-only SH coefficient: sh * C0 + 0.5."""
-    return sh * SH_C0 + 0.5
 
 
 RGB2SH = rgb_to_sh
@@ -94,28 +84,14 @@ def sh_degree_from_coeffs(n_coeffs: int) -> int:
 
 
 def quat_to_rotmat(q: Tensor) -> Tensor:
-    """Rotation matrices from raw quaternions (w, x, y, z), real part first.
+    """Rotation matrices (..., 3, 3) from raw quaternions (..., 4) (w, x, y, z), normalised first.
 
-    q: (..., 4), need not be normalised (it is, with ``F.normalize``, as GES does).
-    Returns R: (..., 3, 3) with
-        R = [[1-2(y²+z²), 2(xy-wz),   2(xz+wy)],
-             [2(xy+wz),   1-2(x²+z²), 2(yz-wx)],
-             [2(xz-wy),   2(yz+wx),   1-2(x²+y²)]].
-    Differentiable; the columns R[..., :, k] are the local axes in world space.
+    The formula lives in :func:`dpges.kernels.projection.quat_to_rotmat` (one copy for the
+    renderer and the scene); this wrapper adds the shape check with a SceneError.
     """
     if q.shape[-1] != 4:
         raise SceneError(f"quats: last dimension must be 4 (w, x, y, z), got shape {tuple(q.shape)}")
-    q = F.normalize(q, dim=-1)
-    w, x, y, z = q.unbind(-1)
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    rows = (
-        torch.stack((1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)), dim=-1),
-        torch.stack((2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)), dim=-1),
-        torch.stack((2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)), dim=-1),
-    )
-    return torch.stack(rows, dim=-2)
+    return _kernel_quat_to_rotmat(q)
 
 
 # --------------------------------------------------------------------------------------
