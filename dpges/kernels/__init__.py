@@ -28,7 +28,9 @@ _EXPORTS = {
     "eval_sh": "colour", "sh_colour": "colour", "sb_colour": "colour", "view_dirs": "colour",
     "surfel_peel": "peel", "PeelOutput": "peel",
     "gaussian_splat": "splat", "SplatOutput": "splat",
-    "composite": "composite", "render_dpges": "composite",
+    "composite": "composite", "render_dpges": "composite", "SurfelParams": "composite",
+    "GaussianParams": "composite", "RenderOptions": "composite", "RenderOutput": "composite",
+    "KernelInputError": "validate",
     "rasterize_2dgs": "raster2dgs", "rasterize_3dgs": "raster3dgs",
     "ssim": "ssim",
 }
