@@ -158,6 +158,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
                     stage.load_state_dict(sd["state"])
                     set_rng_state(sd["rng"])
                     print(f"dpges: resuming stage {name} at iteration {stage.iteration}/{stage.total}", file=sys.stderr)
+                    log.write(stage=name, event="resumed", iter=stage.iteration)
                 else:
                     stage = _make_stage(name, rcfg, data, device, results)
 
