@@ -1,0 +1,277 @@
+"""Scene data shared by all readers, and :func:`load_dataset`, which detects the layout.
+
+A :class:`SceneData` holds train/test :class:`View` s (camera + image file), the initial point
+cloud, the background colour and the scene extent. Pixels are decoded lazily through a
+byte-budgeted LRU cache (:mod:`dpges.data.images`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .camera import Camera
+from .images import ImageCache, ImageReadError, composite, premultiply, read_rgba_uint8, resample_premultiplied
+
+BACKGROUNDS: dict[str, tuple[float, float, float]] = {
+    "white": (1.0, 1.0, 1.0),
+    "black": (0.0, 0.0, 0.0),
+    "gray": (0.5, 0.5, 0.5),
+    "grey": (0.5, 0.5, 0.5),
+}
+
+
+class DatasetError(ValueError):
+    """Bad dataset input. The message names the offending file and says how to fix it."""
+
+
+@dataclass(eq=False)
+class View:
+    """One posed image: its camera (already scaled to the size the image is served at), the
+    image file, and its index in the split."""
+
+    camera: Camera
+    image_path: Path
+    index: int
+    depth_path: Path | None = None
+    """Optional (H, W) float32 ``.npy`` view-space depth (0 = empty), e.g. from ``dpges synth``."""
+    normal_path: Path | None = None
+    """Optional (H, W, 3) float32 ``.npy`` world-space unit normals."""
+
+    @property
+    def name(self) -> str:
+        return self.camera.image_name or self.image_path.name
+
+
+@dataclass(eq=False)
+class SceneData:
+    """A loaded scene. ``image(view)`` decodes on demand (cached within ``image_cache_mb``)."""
+
+    root: Path
+    kind: str
+    """``"nerf_synthetic"`` or ``"colmap"``."""
+    train: list[View]
+    test: list[View]
+    points: np.ndarray
+    """(N, 3) float32 initial point positions."""
+    colors: np.ndarray
+    """(N, 3) float32 initial point colours in [0, 1]."""
+    background: tuple[float, float, float]
+    bounded: bool
+    """True for object-centric synthetic scenes (NeRF-Synthetic); decides some loss weights."""
+    scene_extent: float
+    """3DGS ``getNerfppNorm`` radius: 1.1 x max distance of train camera centres from their mean."""
+    image_cache_mb: float = 2048
+    """Memory budget (MiB) of the decoded-image LRU cache."""
+    _cache: ImageCache = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._cache = ImageCache(int(self.image_cache_mb * 1024 * 1024))
+
+    @property
+    def cache(self) -> ImageCache:
+        return self._cache
+
+    def _premultiplied(self, view: View) -> np.ndarray:
+        """(H, W, 4) float32 premultiplied RGBA at the camera's size."""
+        cam = view.camera
+
+        def load() -> np.ndarray:
+            try:
+                rgba = read_rgba_uint8(view.image_path)
+            except ImageReadError as e:
+                raise DatasetError(str(e)) from None
+            if rgba.shape[:2] == (cam.height, cam.width):
+                return rgba  # cached as uint8: 4 bytes per pixel
+            return resample_premultiplied(premultiply(rgba), cam.width, cam.height)
+
+        arr = self._cache.get((str(view.image_path), cam.width, cam.height), load)
+        return premultiply(arr) if arr.dtype == np.uint8 else arr
+
+    def image(self, view: View) -> torch.Tensor:
+        """(H, W, 3) float32 in [0, 1]: ``rgb * a + background * (1 - a)``."""
+        rgb, _ = composite(self._premultiplied(view), self.background)
+        return rgb
+
+    def alpha(self, view: View) -> torch.Tensor | None:
+        """(H, W) float32 alpha, or None when the file has no alpha channel (all opaque)."""
+        a = torch.from_numpy(np.ascontiguousarray(self._premultiplied(view)[..., 3]))
+        return None if bool((a == 1.0).all()) else a
+
+    def depth(self, view: View) -> torch.Tensor | None:
+        """(H, W) float32 view-space depth (0 = empty) if the scene has depth maps, else None."""
+        if view.depth_path is None:
+            return None
+        d = _load_npy(view.depth_path, 2)
+        cam = view.camera
+        if d.shape != (cam.height, cam.width):
+            d = _resample_masked(d[..., None], d > 0, cam.width, cam.height)[..., 0]
+        return torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32))
+
+    def normal(self, view: View) -> torch.Tensor | None:
+        """(H, W, 3) float32 world-space unit normals (0 = empty) if present, else None."""
+        if view.normal_path is None:
+            return None
+        n = _load_npy(view.normal_path, 3)
+        cam = view.camera
+        if n.shape[:2] != (cam.height, cam.width):
+            n = _resample_masked(n, np.linalg.norm(n, axis=-1) > 0, cam.width, cam.height)
+            norm = np.linalg.norm(n, axis=-1, keepdims=True)
+            n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)
+        return torch.from_numpy(np.ascontiguousarray(n, dtype=np.float32))
+
+    @property
+    def views(self) -> list[View]:
+        return self.train + self.test
+
+    def __repr__(self) -> str:
+        return (
+            f"SceneData(kind={self.kind!r}, root='{self.root}', train={len(self.train)}, test={len(self.test)}, "
+            f"points={len(self.points)}, background={self.background}, bounded={self.bounded}, "
+            f"scene_extent={self.scene_extent:.4f})"
+        )
+
+
+def _load_npy(path: Path, ndim: int) -> np.ndarray:
+    try:
+        a = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise DatasetError(f"map file not found: {path}") from None
+    except (ValueError, OSError, EOFError) as e:
+        raise DatasetError(f"cannot read {path}: {e}; re-create it (e.g. re-run `dpges synth`)") from None
+    if a.ndim != ndim or not np.all(np.isfinite(a)):
+        raise DatasetError(f"{path}: expected a finite {ndim}-D array, got shape {a.shape}")
+    return a.astype(np.float32, copy=False)
+
+
+def _resample_masked(x: np.ndarray, mask: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Area-average (H, W, C) over valid pixels only; 0 where a new pixel has none."""
+    m = mask.astype(np.float32)[..., None]
+    num = resample_premultiplied(np.concatenate([x * m, m], -1).astype(np.float32), width, height)
+    w = num[..., -1:]
+    return np.where(w > 0, num[..., :-1] / np.maximum(w, 1e-12), 0.0).astype(np.float32)
+
+
+def scene_extent(cameras: Sequence[Camera]) -> float:
+    """3DGS ``getNerfppNorm``: ``1.1 * max_i |C_i - mean(C)|`` over camera centres ``C_i``.
+
+    A single camera (or all at one spot) gives 0 there; we return 1.0 instead so that
+    extent-scaled learning rates stay usable.
+    """
+    if not cameras:
+        raise DatasetError("cannot compute the scene extent of an empty camera list")
+    C = np.stack([c.center for c in cameras])
+    r = 1.1 * float(np.max(np.linalg.norm(C - C.mean(0), axis=1)))
+    return r if r > 0 else 1.0
+
+
+def parse_background(background: str | Sequence[float] | None, default: str) -> tuple[float, float, float]:
+    """``"white" | "black" | "gray"`` or 3 floats in [0, 1]; None means the dataset default."""
+    if background is None:
+        background = default
+    if isinstance(background, str):
+        key = background.strip().lower()
+        if key not in BACKGROUNDS:
+            raise DatasetError(f"unknown background {background!r}; use one of {sorted(BACKGROUNDS)} or 3 floats")
+        return BACKGROUNDS[key]
+    try:
+        bg = tuple(float(v) for v in background)
+    except (TypeError, ValueError):
+        raise DatasetError(f"background must be a name or 3 floats, got {background!r}") from None
+    if len(bg) != 3 or not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in bg):
+        raise DatasetError(f"background must be 3 floats in [0, 1], got {background!r}")
+    return bg  # type: ignore[return-value]
+
+
+def detect_layout(root: Path) -> str:
+    """``"nerf_synthetic"`` if ``transforms_train.json`` is there, ``"colmap"`` if a sparse
+    model is (``sparse/0`` or ``sparse/`` with cameras.bin|txt); otherwise DatasetError."""
+    if not root.exists():
+        raise DatasetError(f"dataset folder does not exist: {root}")
+    if not root.is_dir():
+        raise DatasetError(f"dataset path is not a folder: {root}; pass the scene folder")
+    if (root / "transforms_train.json").exists():
+        return "nerf_synthetic"
+    sparse = root / "sparse"
+    if sparse.is_dir():
+        return "colmap"
+    entries = sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())
+    shown = ", ".join(entries[:20]) + (f", ... ({len(entries)} entries)" if len(entries) > 20 else "")
+    hint = ""
+    if (root / "transforms.json").exists():
+        hint = (" It has a single transforms.json (instant-ngp style); split it into "
+                "transforms_train.json and transforms_test.json.")
+    elif any(root.glob("transforms_*.json")):
+        hint = " It has transforms_*.json files but no transforms_train.json."
+    elif (root / "images").is_dir():
+        hint = f" It has images/ but no sparse model: run `dpges colmap {root / 'images'} OUT_DIR` first."
+    raise DatasetError(
+        f"cannot tell the layout of {root}: expected transforms_train.json (NeRF-Synthetic) or "
+        f"sparse/0/ with cameras.bin|txt (COLMAP).{hint} Found: {shown or 'an empty folder'}"
+    )
+
+
+def load_dataset(
+    path: str | Path,
+    *,
+    downscale: int = 1,
+    background: str | Sequence[float] | None = None,
+    num_random_points: int = 100_000,
+    seed: int = 0,
+    image_cache_mb: float = 2048,
+    images: str | None = None,
+    test_every: int = 8,
+    undistort: bool | str | Path = False,
+) -> SceneData:
+    """Load a NeRF-Synthetic or COLMAP scene (layout auto-detected).
+
+    Args:
+        path: the scene folder.
+        downscale: integer factor; images are served at ``round(W / downscale)``. COLMAP scenes
+            use ``images_<downscale>/`` when it exists (and ``images`` is not given).
+        background: ``"white"``, ``"black"``, ``"gray"`` or 3 floats; None = dataset default
+            (white for NeRF-Synthetic, black for COLMAP).
+        num_random_points: NeRF-Synthetic without ``points3d.ply``: size of the random cloud.
+        seed: seed of that random cloud.
+        image_cache_mb: memory budget of the decoded-image LRU cache.
+        images: COLMAP image folder name inside the scene (e.g. ``"images_4"``).
+        test_every: COLMAP: every n-th image (sorted by name, index % n == 0) is a test view
+            (3DGS/LLFF ``llffhold = 8``); 0 puts every image in train.
+        undistort: COLMAP with distorted camera models: False raises; True writes an undistorted
+            copy to ``<scene>/undistorted`` (reused afterwards); a path writes it there.
+    """
+    root = Path(path).expanduser()
+    if isinstance(downscale, bool) or not isinstance(downscale, (int, np.integer)) or downscale < 1:
+        raise DatasetError(f"downscale must be an integer >= 1, got {downscale!r}")
+    if image_cache_mb < 0:
+        raise DatasetError(f"image_cache_mb must be >= 0, got {image_cache_mb}")
+    kind = detect_layout(root)
+    if kind == "nerf_synthetic":
+        from .nerf_synthetic import read_nerf_synthetic
+
+        if images is not None:
+            raise DatasetError(f"{root} is a NeRF-Synthetic scene; the `images` option is for COLMAP scenes only")
+        return read_nerf_synthetic(
+            root,
+            downscale=int(downscale),
+            background=parse_background(background, "white"),
+            num_random_points=num_random_points,
+            seed=seed,
+            image_cache_mb=image_cache_mb,
+        )
+    from .colmap_reader import read_colmap
+
+    return read_colmap(
+        root,
+        downscale=int(downscale),
+        background=parse_background(background, "black"),
+        image_cache_mb=image_cache_mb,
+        images=images,
+        test_every=test_every,
+        undistort=undistort,
+    )
