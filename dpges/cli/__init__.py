@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "render": ("dpges.render.offline", "RenderConfig", "run_render", "render a model to images or a video"),
     "view": ("dpges.cli.pending", "ViewConfig", "run_pending", "open the real-time OpenGL viewer"),
     "serve": ("dpges.cli.pending", "ServeConfig", "run_pending", "serve the WebGL2 viewer for a model"),
-    "bench": ("dpges.cli.pending", "BenchConfig", "run_pending", "run the benchmarks"),
+    "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (kernels, train-lego)"),
     "fetch-weights": ("dpges.eval.lpips_weights", "FetchWeightsConfig", "run_fetch_weights",
                       "fetch LPIPS backbone weights (AlexNet, VGG16) into the cache"),
 }
@@ -65,8 +65,14 @@ def main(argv: list[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), None)
     if command not in COMMANDS:
         command = None
+    passthrough: list[str] = []
+    if "--" in argv:  # everything after `--` goes to the command's `args` field (dpges bench)
+        i = argv.index("--")
+        argv, passthrough = argv[:i], argv[i + 1:]
     parser = build_parser(only=command)
     ns = parser.parse_args(argv)
+    if passthrough:
+        ns.args = tuple(passthrough)
     if ns.command is None:
         parser.print_help()
         return 0

@@ -31,13 +31,6 @@ class ServeConfig:
     _issue: int = 0
 
 
-@dataclass
-class BenchConfig:
-    """Run the benchmarks (kernels, training, rendering) and write JSON results."""
-
-    _issue: int = 3
-
-
 def run_pending(cfg) -> int:
     name = type(cfg).__name__.removesuffix("Config").lower()
     where = f"issue {cfg._issue}" if cfg._issue else "a later issue"
