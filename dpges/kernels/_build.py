@@ -32,7 +32,7 @@ CSRC = Path(__file__).resolve().parent / "csrc"
 #: keep working; inputs are validated in Python before the hot loop anyway.
 CXX_FLAGS = [
     "-O3",
-    "-std=c++17",
+    "-std=c++20",  # torch 2.15 headers refuse -std=c++17; our code is C++17, the headers need 20
     "-fopenmp",
     "-fno-math-errno",
     "-fno-trapping-math",
