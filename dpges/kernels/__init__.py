@@ -31,7 +31,9 @@ _EXPORTS = {
     "composite": "composite", "render_dpges": "composite", "SurfelParams": "composite",
     "GaussianParams": "composite", "RenderOptions": "composite", "RenderOutput": "composite",
     "KernelInputError": "validate",
-    "rasterize_2dgs": "raster2dgs", "rasterize_3dgs": "raster3dgs",
+    "rasterize_2dgs": "raster2dgs", "Raster2DGSOutput": "raster2dgs",
+    "rasterize_3dgs": "raster3dgs", "Raster3DGSOutput": "raster3dgs",
+    "depth_to_normal": "geometry", "depth_to_points": "geometry",
     "ssim": "ssim",
 }
 
