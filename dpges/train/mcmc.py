@@ -180,6 +180,7 @@ def position_noise(means: torch.Tensor, quats: torch.Tensor, log_scales: torch.T
     z = torch.randn((n, 3), generator=generator, dtype=torch.float32).to(means.device, means.dtype)
     R = quat_to_rotmat(quats.detach())
     s2 = torch.exp(2.0 * log_scales.detach())
-    cov = (R * s2[:, None, :]) @ R.transpose(1, 2)
     z = z * (noise_gate(opacities.detach()) * (noise_lr * lr_xyz))[:, None]
-    return (cov @ z[..., None])[..., 0]
+    # Σ z = R (s² ⊙ (Rᵀ z)), without forming the (N,3,3) covariance
+    local = torch.einsum("nji,nj->ni", R, z) * s2
+    return torch.einsum("nij,nj->ni", R, local)
