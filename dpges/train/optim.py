@@ -117,7 +117,8 @@ class ParamStore:
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        out = {"tensors": {k: v.detach().cpu() for k, v in self.tensors.items()}, "optimizer": None}
+        # clone: on CPU .cpu() is a no-op view, and an in-memory snapshot must not follow later steps
+        out = {"tensors": {k: v.detach().cpu().clone() for k, v in self.tensors.items()}, "optimizer": None}
         if self.optimizer is not None:
             groups = []
             for g in self.optimizer.param_groups:
@@ -125,7 +126,7 @@ class ParamStore:
                 st = self.optimizer.state.get(p, {})
                 groups.append({
                     "name": g["name"], "lr": g["lr"],
-                    "state": {k: (v.detach().cpu() if torch.is_tensor(v) else v) for k, v in st.items()},
+                    "state": {k: (v.detach().cpu().clone() if torch.is_tensor(v) else v) for k, v in st.items()},
                 })
             out["optimizer"] = groups
         return out

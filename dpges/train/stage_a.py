@@ -12,18 +12,19 @@ Each iteration: one training view (ViewSampler), render with :func:`rasterize_2d
 
 with λ_n = 0.05 once past ``normal_from`` (2DGS: iteration > 7000), n_r the rendered (blended,
 unnormalised) world normal, ñ = V(D) the normal of the rendered depth D (median depth for
-bounded scenes, expected depth otherwise; :func:`depth_to_normal`) and α the detached
+bounded scenes, expected depth otherwise; :func:`dpges.kernels.geometry.depth_to_normal`,
+facing the camera like the rendered normals) and α the detached
 rendered alpha (2DGS multiplies the depth normal by it).  Distortion λ = 0 (2DGS default).
 
-Learning rates (Adam, eps 1e-15): xyz 1.6e-4 → 1.6e-6 (× scene extent; log-linear with 3DGS's
-delay multiplier 0.01 over ``xyz_lr_steps``), SH DC 2.5e-3, SH rest 2.5e-3/20, opacity 0.05,
+Learning rates (Adam, eps 1e-15): xyz 1.6e-4 → 1.6e-6 (× scene extent; log-linear over
+``xyz_lr_steps``; 2DGS's delay multiplier 0.01 is inert with its 0 delay steps), SH DC 2.5e-3, SH rest 2.5e-3/20, opacity 0.05,
 scaling 5e-3, rotation 1e-3.  The active SH degree is min(cfg.sh_degree, it // sh_interval).
 
 Density control (:mod:`dpges.train.densify_2dgs`): statistics while it < densify_until;
 densify + prune when it > densify_from and it % densify_interval == 0 (grad threshold 2e-4 on
 the means2d pseudo-gradient, which ``rasterize_2dgs`` gives in 2DGS's NDC units; percent_dense
-0.01; prune opacity < 0.05; big-point pruning (> 0.1 extent) once it > reset_interval; never
-more than cfg.cap_a splats); opacity reset when it % reset_interval == 0 (and, on a white
+0.01; prune opacity < 0.05; big-point pruning (> 0.1 extent) once it > reset_interval, no
+screen-size pruning (see densify_2dgs); never more than cfg.cap_a splats); opacity reset when it % reset_interval == 0 (and, on a white
 background, at it == densify_from), while it < densify_until.
 
 Schedule rule.  ``preset == "paper"`` uses the 2DGS numbers unchanged: densify every 100 from
@@ -32,11 +33,19 @@ over 30000 steps (the 2DGS schedule length; the stage has 20k iterations, spec �
 presets ("cpu", "tiny") scale every one of these intervals by r = iters_a / 20000 (the paper's
 stage length), rounding to the nearest integer and at least 1: e.g. cpu (3000 iterations, r =
 0.15) densifies every 15 from 75, resets every 450, raises the SH degree every 150, starts the
-normal loss after 1050 and decays xyz over 4500 steps.  ``densify_until`` is cfg.densify_until_a.
-One extra guard: no opacity reset within the last ``RESET_RECOVERY`` = 200 iterations of the
-stage — from 0.01 the opacity logit needs ~120 Adam steps at lr 0.05 to climb back above 0.8,
-and a reset it cannot recover from would leave no surfels (this only bites the tiny preset;
-paper's last reset is at 12000 of 20000).
+normal loss after 1050 and decays xyz over 4500 steps; tiny (120) densifies every iteration.
+``densify_until`` is cfg.densify_until_a.
+Two guards keep the opacity reset meaningful when intervals shrink (Adam moves a logit by at
+most ~lr = 0.05 per step, so recovering from a reset takes a fixed number of iterations, not a
+fraction of the stage):
+
+* no densify/prune within ``RESET_GUARD`` = 100 iterations after a reset (2DGS's own gap
+  between a reset at 3000 and the next densify at 3100, so paper is unchanged): the splats
+  need ~35 steps to climb from 0.01 back over the 0.05 pruning threshold, and pruning 15
+  iterations after a reset (cpu) removed every splat;
+* no opacity reset within the last ``RESET_RECOVERY`` = 200 iterations of the stage: from 0.01
+  the logit needs ~120 steps to pass 0.8, and a reset it cannot recover from would leave no
+  surfels (this only bites the tiny preset; paper's last reset is at 12000 of 20000).
 
 Output (:meth:`StageA.result`): the splats with opacity > 0.8 as surfels (position, rotation,
 2 scales, SH; eps = 0, stage C computes it), the others as 3D Gaussians (GES-mode leftovers,
@@ -52,12 +61,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch import Tensor
 
 from dpges.data.dataset import SceneData
 from dpges.kernels.colour import sh_colour, view_dirs
+from dpges.kernels.geometry import depth_to_normal
 from dpges.kernels.projection import camera_position, project_surfels
 from dpges.kernels.raster2dgs import CUTOFF, NEAR, Raster2DGSOutput, rasterize_2dgs
 from dpges.scene.params import GaussianSet, SurfelSet, num_sh_coeffs, rgb_to_sh
@@ -69,7 +78,7 @@ from .densify_2dgs import DensifyStats, densify_and_prune, reset_opacity
 from .losses import normal_consistency_loss, rgb_loss
 from .optim import ParamStore
 
-__all__ = ["StageA", "StageAResult", "StageASchedule", "depth_to_normal", "SURFEL_OPACITY"]
+__all__ = ["StageA", "StageAResult", "StageASchedule", "SURFEL_OPACITY"]
 
 PREFIX = "a"
 SURFEL_OPACITY = 0.8
@@ -78,10 +87,12 @@ LEFTOVER_SCALE3 = 0.1
 """Third scale of a leftover splat turned into a 3D Gaussian: 0.1 · mean(s_u, s_v)."""
 RESET_RECOVERY = 200
 """No opacity reset within this many iterations of the stage end (module doc)."""
+RESET_GUARD = 100
+"""No densify/prune within this many iterations after an opacity reset (module doc)."""
 MIN_SURFEL_FRACTION = 0.01
 """Warn when fewer than this fraction of the splats pass the surfel threshold."""
 
-LR_XYZ_INIT, LR_XYZ_FINAL, LR_XYZ_DELAY_MULT = 1.6e-4, 1.6e-6, 0.01
+LR_XYZ_INIT, LR_XYZ_FINAL = 1.6e-4, 1.6e-6
 LR_SH, LR_OPACITY, LR_SCALING, LR_ROTATION = 2.5e-3, 0.05, 5e-3, 1e-3
 LAMBDA_DSSIM, LAMBDA_NORMAL = 0.2, 0.05
 GRAD_THRESHOLD, PERCENT_DENSE, MIN_OPACITY = 2e-4, 0.01, 0.05
@@ -111,13 +122,27 @@ class StageASchedule:
             base = {k: max(1, int(round(v * r))) for k, v in base.items()}
         return cls(total=total, densify_until=int(cfg.densify_until_a), **base)
 
-    def densify_at(self, it: int) -> bool:
-        return self.densify_from < it < self.densify_until and it % self.densify_interval == 0
+    def densify_at(self, it: int, white_background: bool) -> bool:
+        """Densify + prune at ``it``: on the interval, and not within RESET_GUARD iterations after a reset."""
+        if not (self.densify_from < it < self.densify_until and it % self.densify_interval == 0):
+            return False
+        last = self.last_reset_before(it, white_background)
+        return last is None or it - last >= RESET_GUARD
 
     def reset_at(self, it: int, white_background: bool) -> bool:
-        if it >= self.densify_until or it + RESET_RECOVERY > self.total:
+        if it <= 0 or it >= self.densify_until or it + RESET_RECOVERY > self.total:
             return False
         return it % self.reset_interval == 0 or (white_background and it == self.densify_from)
+
+    def last_reset_before(self, it: int, white_background: bool) -> int | None:
+        """The last opacity-reset iteration < ``it`` (None if none); stateless, so resume-safe."""
+        m = ((it - 1) // self.reset_interval) * self.reset_interval
+        while m > 0 and not self.reset_at(m, white_background):
+            m -= self.reset_interval
+        cands = [m] if m > 0 else []
+        if white_background and self.densify_from < it and self.reset_at(self.densify_from, True):
+            cands.append(self.densify_from)
+        return max(cands) if cands else None
 
     def sh_degree_at(self, it: int, max_degree: int) -> int:
         return min(int(max_degree), it // self.sh_interval)
@@ -139,33 +164,6 @@ class StageAResult:
     """Counts and fractions for the log."""
 
 
-def depth_to_normal(depth: Tensor, viewmat: Tensor, K: Tensor) -> Tensor:
-    """V(D): world-space normals of a depth map from central differences (2DGS ``depth_to_normal``).
-
-    P(i, j) = R^T (D(i, j) K^-1 [j + 0.5, i + 0.5, 1]^T − t) (view-space z depth, pixel
-    centres at integer + 0.5);  n = normalize((P(i+1, j) − P(i−1, j)) × (P(i, j+1) − P(i, j−1))),
-    the row difference first, which for OpenCV axes (+y down) points towards the camera.
-
-    Args:
-        depth: (H,W).  viewmat: (4,4) world->camera.  K: (3,3).
-    Returns:
-        (H,W,3), zero on the 1-pixel border (no central difference there).
-    """
-    h, w = depth.shape
-    dt, dev = depth.dtype, depth.device
-    jj = torch.arange(w, dtype=dt, device=dev) + 0.5
-    ii = torch.arange(h, dtype=dt, device=dev) + 0.5
-    x = ((jj[None, :] - K[0, 2]) / K[0, 0]) * depth
-    y = ((ii[:, None] - K[1, 2]) / K[1, 1]) * depth
-    cam = torch.stack([x, y, depth], -1)
-    R, t = viewmat[:3, :3], viewmat[:3, 3]
-    P = (cam - t) @ R  # R^T (cam - t) row-wise
-    d_row = P[2:, 1:-1] - P[:-2, 1:-1]
-    d_col = P[1:-1, 2:] - P[1:-1, :-2]
-    n = F.normalize(torch.cross(d_row, d_col, dim=-1), dim=-1)
-    return F.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
-
-
 def _knn_scales(points: np.ndarray, fallback: float) -> np.ndarray:
     """sqrt(max(mean squared distance to the 3 nearest neighbours, 1e-7)) per point (N,)."""
     n = points.shape[0]
@@ -175,6 +173,17 @@ def _knn_scales(points: np.ndarray, fallback: float) -> np.ndarray:
     d, _ = cKDTree(points.astype(np.float64)).query(points.astype(np.float64), k=k)
     d2 = np.mean(np.asarray(d)[:, 1:] ** 2, axis=1)
     return np.sqrt(np.maximum(d2, 1e-7))
+
+
+def _clone_tree(obj):
+    """Deep copy of nested dicts/lists/tuples with every tensor cloned."""
+    if torch.is_tensor(obj):
+        return obj.detach().clone()
+    if isinstance(obj, dict):
+        return {k: _clone_tree(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_clone_tree(v) for v in obj)
+    return obj
 
 
 class StageA:
@@ -250,8 +259,7 @@ class StageA:
         }
 
     def _xyz_lr(self, it: int) -> float:
-        return exp_lr(it, LR_XYZ_INIT * self.extent, LR_XYZ_FINAL * self.extent, self.schedule.xyz_lr_steps,
-                      delay_mult=LR_XYZ_DELAY_MULT)
+        return exp_lr(it, LR_XYZ_INIT * self.extent, LR_XYZ_FINAL * self.extent, self.schedule.xyz_lr_steps)
 
     # ------------------------------------------------------------------ rendering
     @property
@@ -318,11 +326,12 @@ class StageA:
                                         "l_normal": l_normal, "sh_degree": deg}
         if it < sch.densify_until:
             self.stats.add(sink.grad, proj.valid, proj.radii)
-        if sch.densify_at(it):
+        if sch.densify_at(it, self.white):
             self.stats, counts = densify_and_prune(
                 self.store, self.stats, prefix=PREFIX, grad_threshold=GRAD_THRESHOLD, percent_dense=PERCENT_DENSE,
                 extent=self.extent, min_opacity=MIN_OPACITY, prune_big=it > sch.reset_interval,
                 max_screen_size=None, cap=self.cap, generator=self.generator)
+            counts.pop("n")
             info.update(counts)
         if sch.reset_at(it, self.white):
             reset_opacity(self.store, PREFIX)
@@ -331,24 +340,25 @@ class StageA:
         self.store.zero_grad()
         self.iteration = it
         self._result = None
-        n_surf = int((self.store[f"{PREFIX}.opacity_raw"].detach() > math.log(SURFEL_OPACITY / (1 - SURFEL_OPACITY)))
-                     .sum())
+        n_surf = int((torch.sigmoid(self.store[f"{PREFIX}.opacity_raw"].detach()) > SURFEL_OPACITY).sum())
         info.update(n_splats=self.num_splats, n_surfels=n_surf, n_gaussians=self.num_splats - n_surf)
         return info
 
     def state_dict(self) -> dict:
-        return {
+        """A snapshot (tensors copied: ParamStore.state_dict's CPU tensors alias the live ones)."""
+        return _clone_tree({
             "name": self.name,
             "iteration": self.iteration,
             "store": self.store.state_dict(),
             "stats": self.stats.state_dict(),
             "sampler": self.sampler.state_dict(),
             "generator": self.generator.get_state(),
-        }
+        })
 
     def load_state_dict(self, sd: dict) -> None:
         if sd.get("name") != self.name:
             raise TrainingError(f"stage A cannot load a checkpoint of stage {sd.get('name')!r}")
+        sd = _clone_tree(sd)  # training must not write into the caller's dict
         store = ParamStore.from_state_dict(sd["store"], self.device, eps=1e-15)
         stats = DensifyStats.from_state_dict(sd["stats"], self.device)
         if len(stats) != int(store[f"{PREFIX}.means"].shape[0]):
