@@ -67,7 +67,8 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     t_render = 0.0
     for view in tqdm(views, desc="eval", unit="view", file=sys.stderr, disable=not progress):
         t0 = time.perf_counter()
-        img = render_view(params, view.camera, opts, background=data.background).color
+        # clamp as the 8-bit protocol does (renders may overshoot [0, 1] slightly)
+        img = render_view(params, view.camera, opts, background=data.background).color.clamp(0.0, 1.0)
         t_render += time.perf_counter() - t0
         gt = data.image(view)
         m = compute_metrics(img, gt, lpips_nets=nets)
