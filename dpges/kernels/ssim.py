@@ -41,6 +41,15 @@ def _window_1d(window_size: int, sigma: float) -> Tensor:
     return g / g.sum()
 
 
+def window_1d(window_size: int = 11, sigma: float = 1.5) -> Tensor:
+    """The normalised 1D Gaussian g of the separable window (validated arguments), float64."""
+    if not isinstance(window_size, int) or window_size < 1 or window_size % 2 == 0:
+        raise ValueError(f"window_size must be a positive odd integer, got {window_size!r}")
+    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
+    return _window_1d(window_size, float(sigma))
+
+
 def gaussian_window(
     window_size: int = 11,
     sigma: float = 1.5,
@@ -53,11 +62,7 @@ def gaussian_window(
     Returns a (channels, 1, window_size, window_size) tensor, g g^T with
     g[i] = exp(-(i - window_size//2)^2 / (2 sigma^2)) / sum(...); it sums to 1.
     """
-    if not isinstance(window_size, int) or window_size < 1 or window_size % 2 == 0:
-        raise ValueError(f"window_size must be a positive odd integer, got {window_size!r}")
-    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
-    g = _window_1d(window_size, float(sigma))
+    g = window_1d(window_size, sigma)
     w2 = torch.outer(g, g)
     return w2.to(dtype=dtype, device=device).expand(channels, 1, window_size, window_size).contiguous()
 
@@ -101,20 +106,22 @@ def ssim_map(img: Tensor, gt: Tensor, window_size: int = 11, sigma: float = 1.5)
     if x.dtype != y.dtype:
         y = y.to(x.dtype)
     c = x.shape[1]
-    w = gaussian_window(window_size, sigma, c, x.dtype, x.device)
     pad = window_size // 2
-
-    def blur(t: Tensor) -> Tensor:
-        return F.conv2d(t, w, padding=pad, groups=c)
-
-    mu_x = blur(x)
-    mu_y = blur(y)
+    # The 2D Gaussian window is the outer product of the 1D one, and zero padding commutes with
+    # the split, so two 1D convolutions give the 3DGS 11x11 result at ~1/5 of the cost; the
+    # five local statistics are blurred in one grouped call.
+    g = window_1d(window_size, sigma).to(dtype=x.dtype, device=x.device)
+    stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (B, 5C, H, W)
+    k = stack.shape[1]
+    blurred = F.conv2d(stack, g.view(1, 1, 1, -1).expand(k, 1, 1, window_size), padding=(0, pad), groups=k)
+    blurred = F.conv2d(blurred, g.view(1, 1, -1, 1).expand(k, 1, window_size, 1), padding=(pad, 0), groups=k)
+    mu_x, mu_y, e_xx, e_yy, e_xy = blurred.split(c, dim=1)
     mu_x2 = mu_x * mu_x
     mu_y2 = mu_y * mu_y
     mu_xy = mu_x * mu_y
-    sigma_x2 = blur(x * x) - mu_x2
-    sigma_y2 = blur(y * y) - mu_y2
-    sigma_xy = blur(x * y) - mu_xy
+    sigma_x2 = e_xx - mu_x2
+    sigma_y2 = e_yy - mu_y2
+    sigma_xy = e_xy - mu_xy
     num = (2.0 * mu_xy + C1) * (2.0 * sigma_xy + C2)
     den = (mu_x2 + mu_y2 + C1) * (sigma_x2 + sigma_y2 + C2)
     return num / den

@@ -61,6 +61,10 @@ def check_tensor(
     elif floating and t.dtype not in FLOAT_DTYPES:
         raise KernelInputError(f"{name} must be float32 or float64, got {t.dtype}")
     if finite and t.is_floating_point() and t.numel() > 0:
+        # Fast path: NaN/inf make the sum non-finite, so a finite sum proves the tensor clean
+        # (a full isfinite pass cost ~5 ms per training step); otherwise look properly.
+        if bool(torch.isfinite(t.detach().sum())):
+            return t
         if allow_pos_inf:
             bad = torch.isnan(t) | (t == float("-inf"))
             what = "NaN or -inf"
