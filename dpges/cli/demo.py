@@ -33,6 +33,29 @@ class DemoConfig:
     """Random seed of the scene generator and of training."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
     """Training preset (tiny: a one-minute smoke run)."""
+    schedule: float = 0.5
+    """Fraction of the preset's iteration counts and intervals to train (1.0: the whole cpu
+    preset, ~2x longer; 0.5 keeps the demo, first kernel compilation included, near 10 minutes
+    on 2 cores)."""
+
+
+#: TrainConfig fields counted in iterations, scaled together by ``--schedule``
+_SCHEDULE_FIELDS = ("iters_a", "iters_b", "iters_c", "checkpoint_every", "densify_until_a", "eps_recompute_at",
+                    "split_every", "add_every", "prune_surfels_every")
+
+
+def scaled_schedule(tcfg, factor: float):
+    """``tcfg`` with the preset's iteration counts and intervals multiplied by ``factor``."""
+    import dataclasses
+
+    from dpges.train.config import PRESETS
+
+    if factor == 1.0:
+        return tcfg
+    if not 0 < factor <= 4:
+        raise ValueError(f"--schedule must be in (0, 4], got {factor}")
+    p = PRESETS[tcfg.preset]
+    return dataclasses.replace(tcfg, **{k: max(1, round(p[k] * factor)) for k in _SCHEDULE_FIELDS})
 
 
 def run_demo(cfg: DemoConfig) -> int:
@@ -56,7 +79,8 @@ def run_demo(cfg: DemoConfig) -> int:
           f"{data.train[0].camera.width}x{data.train[0].camera.height}, {len(data.points)} initial points")
     resume = (run_dir / "config.json").exists()
     print(f"[2/3] training ({cfg.preset} preset){' — resuming' if resume else ''} into {run_dir} ...", flush=True)
-    summary = train(TrainConfig(data=scene_dir, out=run_dir, preset=cfg.preset, seed=cfg.seed, resume=resume))
+    summary = train(scaled_schedule(TrainConfig(data=scene_dir, out=run_dir, preset=cfg.preset, seed=cfg.seed,
+                                                resume=resume), cfg.schedule))
     if not summary["finished"]:
         print(f"training stopped; run `dpges demo --out-dir {out}` again to resume")
         return 130
