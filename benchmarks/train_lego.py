@@ -12,7 +12,6 @@ interrupted run resumes.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> int:
     from dpges.eval.evaluate import EvalConfig, evaluate
-    from dpges.train.checkpoint import atomic_write_json
+    from dpges.atomic import atomic_write_json
     from dpges.train.config import TrainConfig
     from dpges.train.pipeline import train
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from dpges.data.synth import SynthConfig, generate_scene
 from dpges.train.config import TrainConfig

@@ -12,7 +12,6 @@ downscaling then compositing equals compositing then downscaling (no dark or lig
 
 from __future__ import annotations
 
-import os
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -147,7 +146,7 @@ def list_images(folder: Path) -> list[Path]:
 
 def write_png_atomic(path: Path, rgb_or_rgba: np.ndarray) -> None:
     """Write a uint8 (H, W, 3|4) array as PNG through a temp file + ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    Image.fromarray(np.ascontiguousarray(rgb_or_rgba)).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    from dpges.atomic import atomic_open
+
+    with atomic_open(path) as f:
+        Image.fromarray(np.ascontiguousarray(rgb_or_rgba)).save(f, format="PNG")

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-import torch
 
 
 @dataclass
@@ -45,7 +44,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     from dpges.data.dataset import load_dataset
     from dpges.render.offline import find_model, model_params, options_from_config, render_view, save_png
     from dpges.scene.ply import load_ply
-    from dpges.train.checkpoint import atomic_write_json
+    from dpges.atomic import atomic_write_json
 
     from .metrics import compute_metrics
 

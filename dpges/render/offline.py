@@ -104,7 +104,7 @@ def save_png(path: Path, img: torch.Tensor | np.ndarray) -> None:
 
     from PIL import Image
 
-    from dpges.train.checkpoint import atomic_write_bytes
+    from dpges.atomic import atomic_write_bytes
 
     arr = to_uint8(img) if isinstance(img, torch.Tensor) else img
     buf = io.BytesIO()

@@ -35,12 +35,13 @@ from __future__ import annotations
 import math
 import os
 import re
-import secrets
 import warnings
 from pathlib import Path
 
 import numpy as np
 import plyfile
+
+from dpges.atomic import atomic_open
 import torch
 
 from .params import (
@@ -200,28 +201,9 @@ def save_ply(path: str | os.PathLike, model: Model, *, gaussian_kind_flag: bool 
     ]
     ply = plyfile.PlyData([plyfile.PlyElement.describe(rows, "vertex")], text=False, byte_order="<",
                           comments=comments)
-    _atomic_write(path, ply)
+    with atomic_open(path) as f:
+        ply.write(f)
     return path
-
-
-def _atomic_write(path: Path, ply: plyfile.PlyData) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # Same folder (so os.replace is atomic); O_EXCL with mode 0o666 so the umask applies as for
-    # a normal file (mkstemp would leave the model readable by its owner only).
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            ply.write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 # --------------------------------------------------------------------------------------

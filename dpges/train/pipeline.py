@@ -27,7 +27,9 @@ import torch
 
 from dpges.configs import config_to_dict
 
-from .checkpoint import atomic_write_json, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from dpges.atomic import atomic_write_json
+
+from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .common import Progress, RunLog
 from .config import TrainConfig
 from .densify import TrainingError

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from dpges.atomic import atomic_write_bytes
 
 from .config import SynthError
 
@@ -21,19 +21,8 @@ TEMP_FILE = re.compile(r"^\.synth-tmp-")
 
 
 def write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: a temp file in the same folder, then ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".synth-tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write ``data`` to ``path`` atomically (temp files are named ``.synth-tmp-*``, see TEMP_FILE)."""
+    atomic_write_bytes(path, data, temp_prefix=".synth-tmp-")
 
 
 def write_json(path: Path, obj) -> None:

@@ -1,0 +1,52 @@
+"""Atomic file writes: every file dpges writes goes through here.
+
+A temp file is created in the destination folder (so ``os.replace`` is an atomic rename on
+POSIX), written, flushed and fsynced, then renamed over the destination.  A crash at any
+moment leaves either the old complete file or the new complete one, never a torn file; on an
+error the temp file is removed.  Files are created with mode 0o666 minus the umask, like a
+normal ``open`` (``mkstemp`` would make them owner-only).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, BinaryIO, Iterator
+
+
+@contextmanager
+def atomic_open(path: str | os.PathLike, *, temp_prefix: str | None = None) -> Iterator[BinaryIO]:
+    """``with atomic_open(p) as f: f.write(...)`` — ``p`` appears complete only on success.
+
+    temp_prefix: name prefix of the temp file (default ``.<name>.``), for callers that
+    recognise their own leftovers.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = temp_prefix if temp_prefix is not None else f".{path.name}."
+    tmp = path.parent / f"{prefix}{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, temp_prefix: str | None = None) -> None:
+    with atomic_open(path, temp_prefix=temp_prefix) as f:
+        f.write(data)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = True) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n").encode())
