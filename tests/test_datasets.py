@@ -433,3 +433,13 @@ def test_colmap_bad_input(tmp_path, breakage, match):
         kw["images"] = "images_3"
     with pytest.raises(DatasetError, match=match):
         load_dataset(root, **kw)
+
+
+def test_zero_random_points_gives_empty_cloud():
+    from dpges.data.dataset import DatasetError
+    from dpges.data.nerf_synthetic import random_points
+
+    xyz, rgb = random_points(0, seed=0)
+    assert xyz.shape == (0, 3) and rgb.shape == (0, 3)
+    with pytest.raises(DatasetError, match=">= 0"):
+        random_points(-1, seed=0)

@@ -125,9 +125,11 @@ def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def random_points(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """3DGS's synthetic-scene init: ``n`` points uniform in ``[-1.3, 1.3]^3``, colours
-    ``0.5 + C0 * U[0,1)/255``."""
-    if n <= 0:
-        raise DatasetError(f"num_random_points must be positive, got {n}")
+    ``0.5 + C0 * U[0,1)/255``.  ``n = 0`` gives an empty cloud (evaluation and rendering need none)."""
+    if n < 0:
+        raise DatasetError(f"num_random_points must be >= 0, got {n}")
+    if n == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
     rng = np.random.default_rng(seed)
     xyz = (rng.random((n, 3)) * (2 * _RANDOM_BOX) - _RANDOM_BOX).astype(np.float32)
     rgb = (0.5 + _SH_C0 * rng.random((n, 3)) / 255.0).astype(np.float32)
