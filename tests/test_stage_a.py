@@ -19,7 +19,7 @@ from dpges.data.dataset import load_dataset
 from dpges.data.synth import SynthConfig, generate_scene
 from dpges.kernels.projection import quat_to_rotmat
 from dpges.train.checkpoint import load_checkpoint, save_checkpoint
-from dpges.train.config import TrainConfig
+from dpges.train.config import PRESETS, TrainConfig
 from dpges.train.densify import TrainingError
 from dpges.train.densify_2dgs import DensifyStats, densify_and_prune, reset_opacity
 from dpges.train.optim import ParamStore
@@ -206,12 +206,12 @@ def test_schedule_rule(tmp_path):
     assert paper.sh_degree_at(999, 3) == 0 and paper.sh_degree_at(2000, 3) == 2 and paper.sh_degree_at(9000, 3) == 3
     cpu = StageASchedule.from_config(TrainConfig(data=tmp_path, out=tmp_path, preset="cpu").resolve(True))
     assert (cpu.densify_from, cpu.densify_interval, cpu.reset_interval, cpu.sh_interval, cpu.normal_from,
-            cpu.xyz_lr_steps) == (75, 15, 450, 150, 1050, 4500)
-    assert cpu.reset_at(1800, False) and not cpu.reset_at(2250, False)  # 2250 >= densify_until 2200
-    # Guard: no densify within 100 iterations after a reset (white: at 75, then at 450, 900, ...).
-    assert not cpu.densify_at(90, True) and cpu.densify_at(90, False) and cpu.densify_at(180, True)
-    assert cpu.densify_at(450, True) and not cpu.densify_at(465, True) and not cpu.densify_at(540, True)
-    assert cpu.densify_at(555, True)
+            cpu.xyz_lr_steps) == tuple(round(v * PRESETS["cpu"]["iters_a"] / 20000) for v in (500, 100, 3000, 1000, 7000, 30000))
+    assert cpu.reset_at(1200, False) and not cpu.reset_at(1500, False)  # 1500 >= densify_until
+    # Guard: no densify within 100 iterations after a reset (white: at 50, then at 300, 600, ...).
+    assert not cpu.densify_at(60, True) and cpu.densify_at(60, False) and cpu.densify_at(150, True)
+    assert cpu.densify_at(300, True) and not cpu.densify_at(310, True) and not cpu.densify_at(390, True)
+    assert cpu.densify_at(400, True)
     # tiny: no reset the opacities could not recover from (within 200 iterations of the end).
     tiny = StageASchedule.from_config(TrainConfig(data=tmp_path, out=tmp_path, preset="tiny").resolve(True))
     assert tiny.reset_interval == 18 and not any(tiny.reset_at(i, True) for i in range(1, 121))
