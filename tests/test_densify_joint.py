@@ -77,6 +77,18 @@ def test_new_gaussians_scale_opacity_colour():
     assert set(rows) == set(like)
 
 
+def test_new_gaussians_scale_from_existing_neighbours():
+    pts = torch.tensor([[0.0, 0, 0], [10.0, 0, 0]])
+    existing = torch.tensor([[0.1, 0, 0], [0, 0.2, 0], [0, 0, 0.3], [10.1, 0, 0], [10, 0.1, 0], [10, 0, 0.1]])
+    rows = new_gaussians_at(pts, _store().prefix("g"), existing=existing)
+    # point 0: nearest 3 of existing ∪ new are at .1, .2, .3 -> .5 sqrt((.01+.04+.09)/3)
+    assert math.isclose(torch.exp(rows["log_scales"][0, 0]).item(), 0.5 * math.sqrt(0.14 / 3), rel_tol=1e-5)
+    assert math.isclose(torch.exp(rows["log_scales"][1, 0]).item(), 0.5 * 0.1, rel_tol=1e-5)
+    # without the existing points the two new points only see each other (distance 10)
+    alone = new_gaussians_at(pts, _store().prefix("g"))
+    assert math.isclose(torch.exp(alone["log_scales"][0, 0]).item(), 5.0, rel_tol=1e-5)
+
+
 def test_error_sampling_follows_error():
     err = torch.zeros(4, 4)
     err[1, 2] = 3.0

@@ -40,12 +40,14 @@ PRESETS: dict[str, dict] = {
 }
 
 MODES: dict[str, dict] = {
+    # contrib_prune off for MCMC Gaussians: spec §12-A13 ("disable it if the MCMC-initialised set
+    # loses quality") — on lego it removed 71% of them in its first call
     "full": dict(colour="sb", gaussian_init="mcmc", num_layers=3, rim_weight=30.0, trans_grad=True, split=True,
-                 eps_smooth=True),
+                 eps_smooth=True, contrib_prune=False),
     "base": dict(colour="sh", gaussian_init="ges", num_layers=3, rim_weight=30.0, trans_grad=True, split=True,
-                 eps_smooth=True),
+                 eps_smooth=True, contrib_prune=True),
     "ges": dict(colour="sh", gaussian_init="ges", num_layers=1, rim_weight=255.0, trans_grad=False, split=False,
-                eps_smooth=False),
+                eps_smooth=False, contrib_prune=True),
 }
 
 
@@ -92,6 +94,9 @@ class TrainConfig:
     """Split Gaussians larger than twice the local surfel margin every split_every iterations."""
     eps_smooth: Optional[bool] = None
     """KNN-median smoothing of the depth margin (off: raw 2(s_u + s_v))."""
+    contrib_prune: Optional[bool] = None
+    """GES contribution pruning of Gaussians early in stage C (default: on for GES-style Gaussians, off
+    for MCMC ones, spec A13)."""
     eps_factor: float = 2.0
     """Margin constant c in eps = c (s_u + s_v) (spec A7)."""
     colour: Optional[Literal["sb", "sh"]] = None

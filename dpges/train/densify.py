@@ -99,14 +99,24 @@ def sample_error_pixels(err: torch.Tensor, n: int, generator: torch.Generator | 
 
 @torch.no_grad()
 def new_gaussians_at(points: torch.Tensor, like: dict[str, torch.Tensor], *,
+                     existing: torch.Tensor | None = None,
                      generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    """Rows for new Gaussians at ``points`` (P,3), shaped like the fields in ``like`` (store.prefix("g"))."""
+    """Rows for new Gaussians at ``points`` (P,3), shaped like the fields in ``like`` (store.prefix("g")).
+
+    Scale = ½ sqrt(mean squared distance to the 3 nearest neighbours).  GES searches the new
+    points only, which is fine when it adds ~10^5 points at once; we add a few hundred per call
+    on CPU budgets, so neighbours among the new points are far apart and the new Gaussians came
+    out huge (dark blobs of opacity 0.5 that the small joint-stage opacity lr cannot remove in a
+    short schedule).  With ``existing`` (M,3) (the current Gaussian centres), neighbours are
+    searched among existing ∪ new points, so the new Gaussians match the local density.
+    """
     p = points.shape[0]
     dev, dt = points.device, points.dtype
-    if p >= 2:
-        kq = min(4, p)
-        d, _ = cKDTree(points.double().cpu().numpy()).query(points.double().cpu().numpy(), k=kq)
-        d2 = np.mean(np.asarray(d)[:, 1:] ** 2, axis=1)
+    pool = points if existing is None or existing.shape[0] == 0 else torch.cat([existing.to(points), points], 0)
+    if p >= 1 and pool.shape[0] >= 2:
+        kq = min(4, pool.shape[0])
+        d, _ = cKDTree(pool.double().cpu().numpy()).query(points.double().cpu().numpy(), k=kq)
+        d2 = np.mean(np.asarray(d).reshape(p, kq)[:, 1:] ** 2, axis=1)
         d2 = np.maximum(d2, 1e-14)
     else:
         d2 = np.full(p, 1e-4)

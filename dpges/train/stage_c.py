@@ -11,7 +11,7 @@ and Adam.  Scheduled operations (all from ``cfg``; the paper preset uses the spe
 |----------------------------------------------------|----------------------------------------------|
 | start, i = eps_recompute_at                        | ε = KNN16-median of 2(s_u + s_v) (§6)         |
 | every prune_surfels_every, i ≤ 0.8·total           | prune surfels by max layer-1 coverage / size  |
-| every add_every/2, i ≤ 2·add_every                 | GES contribution pruning (score < 0.02)       |
+| every add_every/2, i ≤ 2·add_every (contrib_prune) | GES contribution pruning (score < 0.02)       |
 | every add_every, from 3·add_every, until budget    | error-driven Gaussian addition               |
 | every split_every (if cfg.split)                   | split Gaussians larger than 2·ε̄              |
 
@@ -141,7 +141,7 @@ class StageC:
         store.set_lr("g.means", exp_lr(j, 1.6e-5 * self.extent, 1.6e-6 * self.extent, self.total))
         view = self.data.train[self.sampler.next()]
         gt = self.data.image(view).to(self.device)
-        track = j < self.contrib_until
+        track = bool(self.cfg.contrib_prune) and j < self.contrib_until
         out = self.render(view.camera, return_score=track)
         l_rgb = rgb_loss(out.color, gt)
         l_s = l1(out.peel.color, gt)
@@ -181,7 +181,7 @@ class StageC:
             ev["surfels_pruned"] = prune_surfels(store, self.cover_max, cover_threshold=self.cover_threshold,
                                                  extent=self.extent)
             changed_s = True
-        if i % self.contrib_every == 0 and i <= self.contrib_until:
+        if cfg.contrib_prune and i % self.contrib_every == 0 and i <= self.contrib_until:
             ev["gaussians_pruned"] = prune_gaussians_by_score(store, self.score_max)
             changed_g = True
         if cfg.add_every and i % cfg.add_every == 0 and i >= 3 * cfg.add_every:
@@ -226,7 +226,8 @@ class StageC:
         if not pts:
             return 0
         p = torch.cat(pts, 0)[:n_add].float()
-        self.store.append("g", new_gaussians_at(p, self.store.prefix("g"), generator=self.gen))
+        self.store.append("g", new_gaussians_at(p, self.store.prefix("g"), existing=self.store["g.means"].detach(),
+                                                generator=self.gen))
         return int(p.shape[0])
 
     # -- checkpoints / result -----------------------------------------------------------------
