@@ -56,6 +56,10 @@ def test_all_files_written_and_loss_falls(full_run):
         assert last < first, (stage, first, last)
     c_rows = [r for r in log if r.get("stage") == "C" and "psnr" in r]
     assert sum(r["psnr"] for r in c_rows[-3:]) / 3 > MIN_FINAL_PSNR
+    # densification stops at 80% of stage C, so nothing untrained reaches model.ply
+    late = [r for r in log if r.get("stage") == "C" and r.get("iter", 0) > 0.8 * 150
+            and ("gaussians_added" in r or "gaussians_split" in r)]
+    assert not late, late
     st = json.loads((out / "stages.json").read_text())
     assert all(st[s]["done"] for s in "ABC")
 

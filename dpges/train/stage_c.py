@@ -12,8 +12,8 @@ and Adam.  Scheduled operations (all from ``cfg``; the paper preset uses the spe
 | start, i = eps_recompute_at                        | ε = KNN16-median of 2(s_u + s_v) (§6)         |
 | every prune_surfels_every, i ≤ 0.8·total           | prune surfels by max layer-1 coverage / size  |
 | every add_every/2, i ≤ 2·add_every (contrib_prune) | GES contribution pruning (score < 0.02)       |
-| every add_every, from 3·add_every, until budget    | error-driven Gaussian addition               |
-| every split_every (if cfg.split)                   | split Gaussians larger than 2·ε̄              |
+| every add_every, from 3·add_every, until budget, i ≤ 0.8·total | error-driven Gaussian addition  |
+| every split_every (if cfg.split), i ≤ 0.8·total    | split Gaussians larger than 2·ε̄              |
 
 Coverage threshold: GES uses 4 px (synthetic) / 16 px (real) at its training resolution; we
 scale it by the image area relative to 800x800 (so at 200x200 only surfels that are never the
@@ -184,13 +184,16 @@ class StageC:
         if cfg.contrib_prune and i % self.contrib_every == 0 and i <= self.contrib_until:
             ev["gaussians_pruned"] = prune_gaussians_by_score(store, self.score_max)
             changed_g = True
-        if cfg.add_every and i % cfg.add_every == 0 and i >= 3 * cfg.add_every:
+        # Densification stops at 80% of the stage (as surfel pruning does): primitives added or split
+        # at the very end would reach the saved model untrained (added ones are black, opacity 0.5).
+        late = i > 0.8 * self.total
+        if cfg.add_every and i % cfg.add_every == 0 and i >= 3 * cfg.add_every and not late:
             n_now = store["g.means"].shape[0] + store["s.means"].shape[0]
             n_add = additions_per_call(cfg.budget, n_now, self.n_start)
             if n_add > 0:
                 ev["gaussians_added"] = self.add_gaussians(n_add)
                 changed_g = True
-        if cfg.split and cfg.split_every and i % cfg.split_every == 0:
+        if cfg.split and cfg.split_every and i % cfg.split_every == 0 and not late:
             ev["gaussians_split"] = split_large_gaussians(store, store["s.means"], store["s.eps"], generator=self.gen)
             changed_g = True
         if changed_s:
