@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -325,3 +327,22 @@ def project_gaussians(
         valid=valid,
     )
 
+
+def screen_primitives(size: int, n: int, seed: int, sigma_px: tuple[float, float], scale_dims: int):
+    """Shared set-up of the rasterizers' ``benchmark_case`` scenes (float64).
+
+    A 60-degree pinhole camera at the origin looking down +z (size x size pixels) and ``n``
+    primitive centres at uniformly random pixels with depths in [2, 6], with per-axis scales whose
+    projection is uniform in ``sigma_px`` pixels.  Returns ``(K, viewmat, means, scales, g)``;
+    ``g`` is the generator, so callers draw their remaining attributes from the same sequence.
+    """
+    g = torch.Generator().manual_seed(seed)
+    f = 0.5 * size / math.tan(math.radians(30.0))
+    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    V = torch.eye(4, dtype=torch.float64)
+    z = 2.0 + 4.0 * torch.rand(n, generator=g, dtype=torch.float64)
+    px = torch.rand(n, 2, generator=g, dtype=torch.float64) * size
+    means = torch.stack([(px[:, 0] - size / 2) * z / f, (px[:, 1] - size / 2) * z / f, z], -1)
+    sig = sigma_px[0] + (sigma_px[1] - sigma_px[0]) * torch.rand(n, scale_dims, generator=g, dtype=torch.float64)
+    scales = sig * z[:, None] / f
+    return K, V, means, scales, g

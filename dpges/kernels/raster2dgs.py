@@ -463,17 +463,9 @@ def benchmark_case(size: int = 200, n: int = 20000, *, seed: int = 0, dtype=torc
     Returns a dict of keyword arguments for :func:`rasterize_2dgs` (all leaf tensors that need
     gradients have ``requires_grad``), built with project_surfels(cutoff=3.0).
     """
-    from .projection import project_surfels
+    from .projection import project_surfels, screen_primitives
 
-    g = torch.Generator().manual_seed(seed)
-    f = 0.5 * size / math.tan(math.radians(30.0))
-    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    V = torch.eye(4, dtype=torch.float64)
-    z = 2.0 + 4.0 * torch.rand(n, generator=g, dtype=torch.float64)
-    px = torch.rand(n, 2, generator=g, dtype=torch.float64) * size
-    means = torch.stack([(px[:, 0] - size / 2) * z / f, (px[:, 1] - size / 2) * z / f, z], -1)
-    sig = sigma_px[0] + (sigma_px[1] - sigma_px[0]) * torch.rand(n, 2, generator=g, dtype=torch.float64)
-    scales = sig * z[:, None] / f
+    K, V, means, scales, g = screen_primitives(size, n, seed, sigma_px, scale_dims=2)
     # Rotation: identity (facing the camera) tilted about a random in-plane axis.
     ang = math.radians(60.0) * torch.rand(n, generator=g, dtype=torch.float64)
     phi = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)

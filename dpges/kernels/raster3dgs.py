@@ -45,7 +45,6 @@ result (accumulated over views where ``n_pixels > 0``).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -332,17 +331,9 @@ def benchmark_case(size: int = 200, n: int = 20000, *, seed: int = 0, dtype=torc
     Returns a dict of keyword arguments for :func:`rasterize_3dgs`; the differentiable inputs are
     leaves with ``requires_grad``.
     """
-    from .projection import project_gaussians
+    from .projection import project_gaussians, screen_primitives
 
-    g = torch.Generator().manual_seed(seed)
-    f = 0.5 * size / math.tan(math.radians(30.0))
-    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    V = torch.eye(4, dtype=torch.float64)
-    z = 2.0 + 4.0 * torch.rand(n, generator=g, dtype=torch.float64)
-    px = torch.rand(n, 2, generator=g, dtype=torch.float64) * size
-    means = torch.stack([(px[:, 0] - size / 2) * z / f, (px[:, 1] - size / 2) * z / f, z], -1)
-    sig = sigma_px[0] + (sigma_px[1] - sigma_px[0]) * torch.rand(n, 3, generator=g, dtype=torch.float64)
-    scales = sig * z[:, None] / f
+    K, V, means, scales, g = screen_primitives(size, n, seed, sigma_px, scale_dims=3)
     quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
     opac = 0.05 + 0.9 * torch.rand(n, generator=g, dtype=torch.float64)
     proj = project_gaussians(means.to(dtype), quats.to(dtype), scales.to(dtype), opac.to(dtype), V.to(dtype),
