@@ -215,15 +215,16 @@ def test_sh_basis_is_orthonormal_on_the_sphere():
     assert torch.allclose(gram, torch.eye(16, dtype=F64), atol=1e-10)
 
 
-def test_sh_colour_dc_roundtrip_and_clamp():
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+def test_sh_colour_dc_roundtrip_and_clamp(backend):
     rgb = torch.tensor([[0.2, 0.5, 0.9], [-0.3, 0.1, 1.4]], dtype=F64)
     sh = rgb_to_sh(rgb)[:, None, :]
     d = torch.nn.functional.normalize(torch.randn(2, 3, dtype=F64), dim=-1)
-    assert torch.allclose(sh_colour(sh, d, 0, clamp=False), rgb)
-    assert torch.allclose(sh_colour(sh, d, 0), rgb.clamp(min=0))  # spec §12-A17
+    assert torch.allclose(sh_colour(sh, d, 0, clamp=False, backend=backend), rgb)
+    assert torch.allclose(sh_colour(sh, d, 0, backend=backend), rgb.clamp(min=0))  # spec §12-A17
     # extra (inactive) coefficients are ignored
     sh4 = torch.cat([sh, torch.randn(2, 3, 3, dtype=F64)], 1)
-    assert torch.allclose(sh_colour(sh4, d, 0), sh_colour(sh, d, 0))
+    assert torch.allclose(sh_colour(sh4, d, 0, backend=backend), sh_colour(sh, d, 0, backend=backend))
 
 
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
@@ -235,13 +236,14 @@ def test_gradcheck_eval_sh(degree):
     assert gradcheck(lambda s, m: eval_sh(s, view_dirs(m, campos), degree), (sh, means))
 
 
-def test_sb_colour_values():
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+def test_sb_colour_values(backend):
     # lobe 0 points along +z with raw rgb 0 (rho = 0.1); lobe 1 points away (contributes 0).
     sh = rgb_to_sh(torch.tensor([[0.3, 0.4, 0.5]], dtype=F64))[:, None]
     sb = torch.zeros(1, 2, 6, dtype=F64)
     sb[0, 1, 3] = math.pi  # theta = pi: -z
     d = torch.tensor([[0.0, 0.0, 1.0]], dtype=F64)
-    assert torch.allclose(sb_colour(sh, sb, d), torch.tensor([[0.4, 0.5, 0.6]], dtype=F64))
+    assert torch.allclose(sb_colour(sh, sb, d, backend=backend), torch.tensor([[0.4, 0.5, 0.6]], dtype=F64))
     # off-axis by angle t: 0.1 * cos(t)^(4 e^b~)
     t, bt = 0.6, 0.5
     sb[0, 0, 5] = bt
@@ -250,10 +252,10 @@ def test_sb_colour_values():
     beta = 10 * math.log(2)
     rho = torch.tensor([math.log1p(math.exp(beta)) / beta, 0.1, 0.1], dtype=F64)
     exp = torch.tensor([0.3, 0.4, 0.5], dtype=F64) + rho * math.cos(t) ** (4 * math.exp(bt))
-    assert torch.allclose(sb_colour(sh, sb, d2)[0], exp)
+    assert torch.allclose(sb_colour(sh, sb, d2, backend=backend)[0], exp)
     # negative base colours are clamped before the lobes are added
     sh_neg = rgb_to_sh(torch.tensor([[-1.0, 0.4, 0.5]], dtype=F64))[:, None]
-    assert torch.allclose(sb_colour(sh_neg, sb, d2)[0, 0], rho[0] * math.cos(t) ** (4 * math.exp(bt)))
+    assert torch.allclose(sb_colour(sh_neg, sb, d2, backend=backend)[0, 0], rho[0] * math.cos(t) ** (4 * math.exp(bt)))
 
 
 def test_gradcheck_sb_colour():
@@ -271,8 +273,8 @@ def test_gradcheck_sb_colour():
     mu = torch.stack([st * torch.cos(sb[..., 4]), st * torch.sin(sb[..., 4]), torch.cos(sb[..., 3])], -1)
     assert ((mu * dirs[:, None]).sum(-1).abs() > BAND).all()
     c0 = 0.5 + eval_sh(sh, dirs, 1)
-    assert (c0.abs() > BAND).all() and (sb_colour(sh, sb, dirs, 1) > BAND).all()
-    assert gradcheck(lambda a, b, m: sb_colour(a, b, view_dirs(m, campos), 1), (sh, sb, means))
+    assert (c0.abs() > BAND).all() and (sb_colour(sh, sb, dirs, 1, backend="torch") > BAND).all()
+    assert gradcheck(lambda a, b, m: sb_colour(a, b, view_dirs(m, campos), 1, backend="torch"), (sh, sb, means))
 
 
 # ----------------------------------------------------------------------------------------------

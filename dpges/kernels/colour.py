@@ -1,7 +1,9 @@
 """View-dependent colour: real spherical harmonics (3DGS convention) and spherical beta (DBS).
 
-Pure PyTorch, differentiable by autograd (including the view-direction -> position term when
-``dirs`` comes from :func:`view_dirs`). Spec §2.3.
+``eval_sh`` and the ``backend="torch"`` paths are the pure-PyTorch reference, differentiable by
+autograd (including the view-direction -> position term when ``dirs`` comes from
+:func:`view_dirs`). ``sh_colour`` / ``sb_colour`` with ``backend="auto"`` run the compiled kernel
+(``_colour_cpp.py``, ``csrc/colour_math.h``) on CPU tensors. Spec §2.3.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ._build import resolve_backend
+from ._colour_cpp import EXT, colour_cpp
 from .validate import KernelInputError, check_count, check_same, check_tensor
 
 __all__ = ["view_dirs", "eval_sh", "sh_colour", "sb_colour", "SH_C0", "rgb_to_sh", "sh_to_rgb"]
@@ -113,19 +117,24 @@ def eval_sh(sh: Tensor, dirs: Tensor, degree: int) -> Tensor:
     return res
 
 
-def sh_colour(sh: Tensor, dirs: Tensor, degree: int, clamp: bool = True) -> Tensor:
+def sh_colour(sh: Tensor, dirs: Tensor, degree: int, clamp: bool = True, backend: str = "auto") -> Tensor:
     """c(v) = max(0, 0.5 + eval_sh) (spec §2.3; clamp at 0 per §12-A17).
 
     Args:
         sh: (N,C,3).  dirs: (N,3).  degree: 0..3.  clamp: clamp at 0 (default, A17).
+        backend: auto | cpp | torch (see ``dpges.kernels._build.resolve_backend``).
     Returns:
         (N,3).
     """
+    _check_sh(sh, dirs, degree)
+    kind, ext = resolve_backend(backend, sh, dirs, ext=EXT)
+    if kind == "cpp":
+        return colour_cpp(ext, sh, None, dirs, degree, clamp)
     c = 0.5 + eval_sh(sh, dirs, degree)
     return torch.clamp(c, min=0.0) if clamp else c
 
 
-def sb_colour(sh: Tensor, sb: Tensor, dirs: Tensor, sh_degree: int = 0) -> Tensor:
+def sb_colour(sh: Tensor, sb: Tensor, dirs: Tensor, sh_degree: int = 0, backend: str = "auto") -> Tensor:
     """Spherical-beta colour (DBS, spec §2.3).
 
     Args:
@@ -133,6 +142,7 @@ def sb_colour(sh: Tensor, sb: Tensor, dirs: Tensor, sh_degree: int = 0) -> Tenso
         sb: (N,L,6) raw lobe parameters (r, g, b, theta, phi, b~) per lobe (L = 2 in DBS).
         dirs: (N,3) unit view directions.
         sh_degree: active SH degree of the base colour.
+        backend: auto | cpp | torch.
     Returns:
         (N,3) c(v) = max(0, c0(v) + Sum_k rho_k max(0, v . mu_k)^{e_k}), with
         c0 = max(0, 0.5 + SH(v)), mu_k = (sin th cos ph, sin th sin ph, cos th),
@@ -141,7 +151,11 @@ def sb_colour(sh: Tensor, sb: Tensor, dirs: Tensor, sh_degree: int = 0) -> Tenso
     check_tensor("sb", sb, (None, None, 6))
     check_count("sb", sb, sh.shape[0], "primitives in sh")
     check_same([("sh", sh), ("sb", sb)])
-    c0 = sh_colour(sh, dirs, sh_degree, clamp=True)
+    _check_sh(sh, dirs, sh_degree)
+    kind, ext = resolve_backend(backend, sh, sb, dirs, ext=EXT)
+    if kind == "cpp":
+        return colour_cpp(ext, sh, sb, dirs, sh_degree, True)
+    c0 = sh_colour(sh, dirs, sh_degree, clamp=True, backend="torch")
     rgb, theta, phi, bt = sb[..., 0:3], sb[..., 3], sb[..., 4], sb[..., 5]
     st = torch.sin(theta)
     mu = torch.stack([st * torch.cos(phi), st * torch.sin(phi), torch.cos(theta)], dim=-1)  # (N,L,3)

@@ -104,7 +104,7 @@ class RenderOptions:
     return_score: bool = False
     """Also return the per-Gaussian contribution score."""
     backend: str = "auto"
-    """Kernel backend for peel and splat: auto, cpp or torch."""
+    """Kernel backend for projection, colour, peel and splat: auto, cpp or torch."""
 
 
 @dataclass
@@ -138,12 +138,13 @@ def _degree(sh: Tensor, sh_degree: int | None) -> int:
     return d
 
 
-def _colours(sh: Tensor, sb: Tensor | None, means: Tensor, campos: Tensor, sh_degree: int | None) -> Tensor:
+def _colours(sh: Tensor, sb: Tensor | None, means: Tensor, campos: Tensor, sh_degree: int | None,
+             backend: str) -> Tensor:
     dirs = view_dirs(means, campos)
     deg = _degree(sh, sh_degree)
     if sb is None:
-        return sh_colour(sh, dirs, deg, clamp=True)  # clamp at 0: spec §12-A17
-    return sb_colour(sh, sb, dirs, deg)
+        return sh_colour(sh, dirs, deg, clamp=True, backend=backend)  # clamp at 0: spec §12-A17
+    return sb_colour(sh, sb, dirs, deg, backend=backend)
 
 
 def render_dpges(
@@ -169,9 +170,10 @@ def render_dpges(
     o = options or RenderOptions()
     campos = camera_position(viewmat)
     sp = project_surfels(
-        surfels.means, surfels.quats, surfels.scales, viewmat, K, width, height, near=o.near, cutoff=o.surfel_cutoff
+        surfels.means, surfels.quats, surfels.scales, viewmat, K, width, height, near=o.near, cutoff=o.surfel_cutoff,
+        backend=o.backend,
     )
-    s_col = _colours(surfels.sh, surfels.sb, surfels.means, campos, o.sh_degree)
+    s_col = _colours(surfels.sh, surfels.sb, surfels.means, campos, o.sh_degree, o.backend)
     peel = surfel_peel(
         sp.transmats,
         s_col,
@@ -202,8 +204,9 @@ def render_dpges(
         mip=o.mip,
         cutoff=o.gaussian_cutoff,
         clamp=o.clamp,
+        backend=o.backend,
     )
-    g_col = _colours(gaussians.sh, gaussians.sb, gaussians.means, campos, o.sh_degree)
+    g_col = _colours(gaussians.sh, gaussians.sb, gaussians.means, campos, o.sh_degree, o.backend)
     splat = gaussian_splat(
         gp.means2d,
         gp.conics,

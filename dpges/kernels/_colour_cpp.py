@@ -1,0 +1,42 @@
+"""Compiled (C++17/OpenMP) SH / spherical-beta colour with a hand-written backward.
+
+Same contract as :func:`dpges.kernels.colour.sh_colour` and :func:`~dpges.kernels.colour.sb_colour`
+(spec §2.3); the maths is in ``csrc/colour_math.h``, the launcher in ``csrc/colour.cpp``
+(extension ``dpges_colour``).  Why compiled: the reference builds one (N,3) temporary per SH
+term, and their backward zero-fills (N,16,3) slices 16 times; at 100k primitives that cost more
+than the rasterizers.  Inputs are assumed validated by the public functions.
+
+Gradients: sh (zero for coefficients above the active degree), sb, dirs.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["colour_cpp", "EXT"]
+
+EXT = ("dpges_colour", ["colour.cpp"])
+
+
+class _ColourFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sh, sb, dirs, ext, degree, clamp):
+        sh_c, dirs_c = sh.contiguous(), dirs.contiguous()
+        sb_c = sb.contiguous() if sb is not None else sh.new_empty(0)
+        ctx.ext, ctx.opts, ctx.has_sb = ext, (degree, clamp), sb is not None
+        ctx.save_for_backward(sh_c, sb_c, dirs_c)
+        return ext.colour_forward(sh_c, sb_c, dirs_c, degree, clamp)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        sh, sb, dirs = ctx.saved_tensors
+        degree, clamp = ctx.opts
+        d_sh, d_sb, d_dirs = ctx.ext.colour_backward(sh, sb, dirs, degree, clamp, g.contiguous())
+        return d_sh, (d_sb if ctx.has_sb else None), d_dirs, None, None, None
+
+
+def colour_cpp(ext, sh: Tensor, sb: Tensor | None, dirs: Tensor, degree: int, clamp: bool) -> Tensor:
+    """(N,3) colours: SH colour when ``sb`` is None, else spherical-beta colour (always clamped)."""
+    return _ColourFn.apply(sh, sb, dirs, ext, int(degree), bool(clamp or sb is not None))

@@ -1,0 +1,202 @@
+// CPU (OpenMP) launcher of the per-primitive colour maths in colour_math.h: SH colour and
+// spherical-beta colour, forward and backward.  One primitive per loop iteration, so results are
+// independent of the thread count.  Python side: dpges/kernels/_colour_cpp.py.
+#include <torch/extension.h>
+
+#include <vector>
+
+#include "colour_math.h"
+
+using torch::Tensor;
+using namespace dpges::colour;
+
+namespace {
+
+constexpr int kMaxCoeffs = 16;
+
+// Per (primitive, lobe): lobe value max(0, v.mu)^e and rho = softplus(rgb), written branch-free
+// in one flat loop so that gcc can vectorise sin/cos/exp/log (libmvec).
+// Per (primitive, lobe) quantities of the spherical-beta colour, computed branch-free in one flat
+// loop so that gcc can vectorise sin/cos/exp/log (libmvec); the per-primitive loops then need no
+// transcendental functions.
+template <typename T>
+struct LobeTerms {
+    // one entry per (primitive, lobe): value max(0, v.mu)^e, cos = v.mu, e, log(cos) (0 if cos <= 0)
+    std::vector<T> lobe, cs, e, lg;
+    // three per entry: rho = softplus(rgb), rho' (softplus derivative)
+    std::vector<T> rho, rhog;
+    // four per entry: sin th, cos th, sin ph, cos ph
+    std::vector<T> trig;
+};
+
+template <typename T>
+void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, LobeTerms<T>& o) {
+    const int64_t M = N * L;
+    o.lobe.resize(M);
+    o.rho.resize(3 * M);
+    if (grads) o.cs.resize(M), o.e.resize(M), o.lg.resize(M), o.rhog.resize(3 * M), o.trig.resize(4 * M);
+#pragma omp parallel for simd schedule(static)
+    for (int64_t i = 0; i < M; ++i) {
+        const int64_t n = i / L;
+        T lobe, cs, e, lg, rho[3], rhog[3], trig[4];
+        sb_lobe_terms<T>(sb + 6 * i, dirs[3 * n], dirs[3 * n + 1], dirs[3 * n + 2], lobe, cs, e, lg, rho, rhog, trig);
+        o.lobe[i] = lobe;
+        for (int ch = 0; ch < 3; ++ch) o.rho[3 * i + ch] = rho[ch];
+        if (grads) {
+            o.cs[i] = cs, o.e[i] = e, o.lg[i] = lg;
+            for (int ch = 0; ch < 3; ++ch) o.rhog[3 * i + ch] = rhog[ch];
+            for (int j = 0; j < 4; ++j) o.trig[4 * i + j] = trig[j];
+        }
+    }
+}
+
+// out (N,3) = SH colour (sb empty) or SB colour.
+template <typename T>
+void colour_forward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
+                         bool clamp, T* out) {
+    const int nb = (deg + 1) * (deg + 1);
+    LobeTerms<T> lt;
+    if (sb) sb_lobes<T>(sb, dirs, N, L, false, lt);
+    const T *lobe_v = lt.lobe.data(), *rho_v = lt.rho.data();
+#pragma omp parallel for schedule(static)
+    for (int64_t n = 0; n < N; ++n) {
+        const T x = dirs[3 * n], y = dirs[3 * n + 1], z = dirs[3 * n + 2];
+        T Y[kMaxCoeffs];
+        sh_basis<T>(deg, x, y, z, Y);
+        const T* k = sh + n * C * 3;
+        T c[3] = {T(0.5), T(0.5), T(0.5)};
+        for (int i = 0; i < nb; ++i)
+            for (int ch = 0; ch < 3; ++ch) c[ch] += Y[i] * k[3 * i + ch];
+        if (sb != nullptr) {
+            for (int ch = 0; ch < 3; ++ch) c[ch] = c[ch] > T(0) ? c[ch] : T(0);
+            for (int64_t l = 0; l < L; ++l)
+                for (int ch = 0; ch < 3; ++ch) c[ch] += rho_v[3 * (n * L + l) + ch] * lobe_v[n * L + l];
+        }
+        for (int ch = 0; ch < 3; ++ch) out[3 * n + ch] = (clamp && c[ch] < T(0)) ? T(0) : c[ch];
+    }
+}
+
+template <typename T>
+void colour_backward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
+                          bool clamp, const T* g_out, T* d_sh, T* d_sb, T* d_dirs) {
+    const int nb = (deg + 1) * (deg + 1);
+    LobeTerms<T> lt;
+    if (sb) sb_lobes<T>(sb, dirs, N, L, true, lt);
+#pragma omp parallel for schedule(static)
+    for (int64_t n = 0; n < N; ++n) {
+        const T x = dirs[3 * n], y = dirs[3 * n + 1], z = dirs[3 * n + 2];
+        T Y[kMaxCoeffs];
+        sh_basis<T>(deg, x, y, z, Y);
+        const T* k = sh + n * C * 3;
+        T c0[3] = {T(0.5), T(0.5), T(0.5)};
+        for (int i = 0; i < nb; ++i)
+            for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * k[3 * i + ch];
+        T g[3] = {g_out[3 * n], g_out[3 * n + 1], g_out[3 * n + 2]};
+        T dd[3] = {T(0), T(0), T(0)};
+        if (sb != nullptr) {
+            // the final clamp and the c0 clamp gate the gradient (torch's clamp passes it where the
+            // input is >= the bound)
+            T c[3];
+            for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch] > T(0) ? c0[ch] : T(0);
+            for (int64_t l = 0; l < L; ++l)
+                for (int ch = 0; ch < 3; ++ch) c[ch] += lt.rho[3 * (n * L + l) + ch] * lt.lobe[n * L + l];
+            for (int ch = 0; ch < 3; ++ch)
+                if (c[ch] < T(0)) g[ch] = T(0);
+            for (int64_t l = 0; l < L; ++l) {
+                const int64_t i = n * L + l;
+                T* dp = d_sb + 6 * i;
+                const T lobe = lt.lobe[i];
+                T d_lobe = T(0);
+                for (int ch = 0; ch < 3; ++ch) {
+                    dp[ch] = g[ch] * lobe * lt.rhog[3 * i + ch];
+                    d_lobe += g[ch] * lt.rho[3 * i + ch];
+                }
+                dp[3] = dp[4] = dp[5] = T(0);
+                if (lt.cs[i] > T(0)) {
+                    const T e = lt.e[i], d_cos = d_lobe * e * lobe / lt.cs[i];
+                    dp[5] = d_lobe * lobe * lt.lg[i] * e;
+                    const T dmu0 = d_cos * x, dmu1 = d_cos * y, dmu2 = d_cos * z;
+                    const T st = lt.trig[4 * i], ct = lt.trig[4 * i + 1], sp = lt.trig[4 * i + 2],
+                            cp = lt.trig[4 * i + 3];
+                    dp[3] = dmu0 * ct * cp + dmu1 * ct * sp - dmu2 * st;
+                    dp[4] = -dmu0 * st * sp + dmu1 * st * cp;
+                    dd[0] += d_cos * st * cp;
+                    dd[1] += d_cos * st * sp;
+                    dd[2] += d_cos * ct;
+                }
+            }
+            for (int ch = 0; ch < 3; ++ch)
+                if (c0[ch] < T(0)) g[ch] = T(0);
+        } else if (clamp) {
+            for (int ch = 0; ch < 3; ++ch)
+                if (c0[ch] < T(0)) g[ch] = T(0);
+        }
+        T* dk = d_sh + n * C * 3;
+        T a[kMaxCoeffs];
+        for (int i = 0; i < nb; ++i) {
+            a[i] = T(0);
+            for (int ch = 0; ch < 3; ++ch) {
+                dk[3 * i + ch] = Y[i] * g[ch];
+                a[i] += g[ch] * k[3 * i + ch];
+            }
+        }
+        for (int64_t i = 3 * nb; i < 3 * C; ++i) dk[i] = T(0);
+        sh_basis_vjp<T>(deg, x, y, z, a, dd);
+        for (int j = 0; j < 3; ++j) d_dirs[3 * n + j] = dd[j];
+    }
+}
+
+void check_inputs(const Tensor& sh, const Tensor& sb, const Tensor& dirs, int64_t deg) {
+    TORCH_CHECK(sh.dim() == 3 && sh.size(2) == 3 && sh.is_contiguous(), "sh must be contiguous (N, C, 3)");
+    TORCH_CHECK(dirs.dim() == 2 && dirs.size(1) == 3 && dirs.size(0) == sh.size(0) && dirs.is_contiguous(),
+                "dirs must be contiguous (N, 3)");
+    TORCH_CHECK(deg >= 0 && deg <= 3 && sh.size(1) >= (deg + 1) * (deg + 1), "SH degree 0..3 within sh");
+    TORCH_CHECK(sh.size(1) <= kMaxCoeffs, "at most 16 SH coefficients");
+    if (sb.numel() > 0) {
+        TORCH_CHECK(sb.dim() == 3 && sb.size(2) == 6 && sb.size(0) == sh.size(0) && sb.is_contiguous(),
+                    "sb must be contiguous (N, L, 6)");
+        TORCH_CHECK(sb.scalar_type() == sh.scalar_type(), "sb and sh dtypes differ");
+    }
+    TORCH_CHECK(dirs.scalar_type() == sh.scalar_type(), "dirs and sh dtypes differ");
+}
+
+Tensor colour_forward(Tensor sh, Tensor sb, Tensor dirs, int64_t deg, bool clamp) {
+    check_inputs(sh, sb, dirs, deg);
+    const int64_t N = sh.size(0);
+    Tensor out = torch::empty({N, 3}, sh.options());
+    const bool has_sb = sb.numel() > 0;
+    AT_DISPATCH_FLOATING_TYPES(sh.scalar_type(), "colour_forward", [&] {
+        colour_forward_impl<scalar_t>(sh.data_ptr<scalar_t>(), sh.size(1), has_sb ? sb.data_ptr<scalar_t>() : nullptr,
+                                      has_sb ? sb.size(1) : 0, dirs.data_ptr<scalar_t>(), N, int(deg), clamp,
+                                      out.data_ptr<scalar_t>());
+    });
+    return out;
+}
+
+std::vector<Tensor> colour_backward(Tensor sh, Tensor sb, Tensor dirs, int64_t deg, bool clamp, Tensor g_out) {
+    check_inputs(sh, sb, dirs, deg);
+    const int64_t N = sh.size(0);
+    TORCH_CHECK(g_out.sizes() == torch::IntArrayRef({N, 3}) && g_out.is_contiguous() &&
+                    g_out.scalar_type() == sh.scalar_type(),
+                "grad of the colours must be contiguous (N, 3) of the input dtype");
+    const bool has_sb = sb.numel() > 0;
+    Tensor d_sh = torch::empty_like(sh), d_dirs = torch::empty_like(dirs);
+    Tensor d_sb = has_sb ? torch::empty_like(sb) : torch::empty({0}, sh.options());
+    AT_DISPATCH_FLOATING_TYPES(sh.scalar_type(), "colour_backward", [&] {
+        colour_backward_impl<scalar_t>(sh.data_ptr<scalar_t>(), sh.size(1), has_sb ? sb.data_ptr<scalar_t>() : nullptr,
+                                       has_sb ? sb.size(1) : 0, dirs.data_ptr<scalar_t>(), N, int(deg), clamp,
+                                       g_out.data_ptr<scalar_t>(), d_sh.data_ptr<scalar_t>(),
+                                       has_sb ? d_sb.data_ptr<scalar_t>() : nullptr, d_dirs.data_ptr<scalar_t>());
+    });
+    return {d_sh, d_sb, d_dirs};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+    m.doc() = "DP-GES per-primitive colour (SH / spherical beta), forward and backward (CPU/OpenMP)";
+    m.def("colour_forward", &colour_forward,
+          "colour_forward(sh, sb, dirs, degree, clamp) -> (N,3); sb empty = SH colour, else SB colour");
+    m.def("colour_backward", &colour_backward,
+          "colour_backward(sh, sb, dirs, degree, clamp, g_out) -> [d_sh, d_sb, d_dirs]");
+}

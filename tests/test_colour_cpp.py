@@ -1,0 +1,122 @@
+"""Compiled SH / spherical-beta colour (csrc/colour.cpp) against the PyTorch reference.
+
+Outputs and every gradient (sh, sb, view direction -> means) for degrees 0..3, with and without
+the clamp, in float64 (~1e-12) and float32 (1e-5 relative); a gradcheck of the compiled op in
+float64 away from the kinks; large-exponent and linear-softplus branches; thread independence.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+from dpges.kernels._build import load_extension
+from dpges.kernels._colour_cpp import EXT
+from dpges.kernels.colour import eval_sh, sb_colour, sh_colour, view_dirs
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ext():
+    return load_extension(*EXT)
+
+
+def _inputs(n, coeffs, dtype, seed, lobes=2):
+    g = torch.Generator().manual_seed(seed)
+    sh = 0.5 * torch.randn(n, coeffs, 3, generator=g)
+    sh[:, 0] *= 4.0  # so that the DC alone drives some colours below 0 (the clamp)
+    sh = sh.to(dtype).requires_grad_(True)
+    sb = torch.randn(n, lobes, 6, generator=g)
+    sb[..., 5] *= 0.5
+    sb[..., :3] *= 2.0
+    sb = sb.to(dtype).requires_grad_(True)
+    means = torch.randn(n, 3, generator=g).to(dtype).requires_grad_(True)
+    campos = torch.tensor([0.3, -0.2, -4.0], dtype=dtype)
+    return sh, sb, means, campos
+
+
+def _run(fn, inputs, seed):
+    out = fn()
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed + 1)).to(out.dtype)
+    grads = torch.autograd.grad(out, inputs, g, allow_unused=True)
+    return [out] + [torch.zeros_like(x) if q is None else q for q, x in zip(grads, inputs)]
+
+
+def _rel(a, b):
+    return ((a - b).abs().max() / b.abs().max().clamp_min(1e-30)).item()
+
+
+@pytest.mark.parametrize("dtype,tol", [(F64, 1e-12), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("model", ["sh", "sh_clamped", "sb"])
+def test_compiled_colour_matches_reference(dtype, tol, degree, model):
+    sh, sb, means, campos = _inputs(300, 16, dtype, seed=10 * degree + len(model))
+    res = {}
+    for be in ("torch", "cpp"):
+        if model == "sb":
+            fn = lambda: sb_colour(sh, sb, view_dirs(means, campos), degree, backend=be)  # noqa: E731
+            res[be] = _run(fn, [sh, sb, means], seed=degree)
+        else:
+            fn = lambda: sh_colour(sh, view_dirs(means, campos), degree, clamp=model == "sh_clamped",  # noqa: E731
+                                   backend=be)
+            res[be] = _run(fn, [sh, means], seed=degree)
+    names = ["colour", "d_sh", "d_sb", "d_means"] if model == "sb" else ["colour", "d_sh", "d_means"]
+    for name, a, b in zip(names, res["cpp"], res["torch"]):
+        if b.abs().max() == 0:
+            assert a.abs().max() == 0, name
+            continue
+        assert _rel(a, b) < tol, (name, _rel(a, b))
+    # the clamp really is exercised (for SB the base colour's: lobes only add): some values below 0
+    if model != "sh":
+        base = 0.5 + eval_sh(sh, view_dirs(means, campos), degree)
+        assert (base < 0).any() and (base > 0).any()
+    # coefficients above the active degree get exactly zero gradient
+    nb = (degree + 1) ** 2
+    assert (res["cpp"][1][:, nb:] == 0).all()
+
+
+def test_gradcheck_compiled_colour():
+    sh, sb, means, campos = _inputs(6, 4, F64, seed=3)
+    with torch.no_grad():  # keep every output and every lobe away from its kink
+        sh[:, 0] += 2.0
+        sb[..., 3] = 0.3 * sb[..., 3]
+        sb[..., 4] = 0.3 * sb[..., 4]
+        means.copy_(torch.tensor([0.3, -0.2, 0.0], dtype=F64) + 0.2 * means)
+        dirs = view_dirs(means, campos)
+        st = torch.sin(sb[..., 3])
+        mu = torch.stack([st * torch.cos(sb[..., 4]), st * torch.sin(sb[..., 4]), torch.cos(sb[..., 3])], -1)
+        assert ((mu * dirs[:, None]).sum(-1) > 1e-3).all()
+        assert (0.5 + eval_sh(sh, dirs, 1) > 1e-3).all()
+    assert gradcheck(lambda a, b, m: sb_colour(a, b, view_dirs(m, campos), 1, backend="cpp"), (sh, sb, means))
+    assert gradcheck(lambda a, m: sh_colour(a, view_dirs(m, campos), 1, backend="cpp"), (sh, means))
+
+
+def test_extreme_lobe_parameters():
+    """Sharp lobes (e = 4 e^3 ~ 80), lobes facing away, and raw colours in softplus's linear branch."""
+    sh, sb, means, campos = _inputs(200, 1, F64, seed=5)
+    with torch.no_grad():
+        sb[:50, :, 5] = 3.0
+        sb[50:100, :, :3] = 5.0  # beta x = 34.7 > 20: linear branch
+        sb[100:150, :, 3] = torch.pi  # pointing away from +z
+    res = {be: _run(lambda: sb_colour(sh, sb, view_dirs(means, campos), 0, backend=be), [sh, sb, means], 0)
+           for be in ("torch", "cpp")}
+    for a, b in zip(res["cpp"], res["torch"]):
+        assert torch.isfinite(a).all()
+        assert _rel(a, b) < 1e-12
+
+
+def test_compiled_colour_is_thread_independent():
+    sh, sb, means, campos = _inputs(5000, 16, torch.float32, seed=9)
+    old = torch.get_num_threads()
+    outs = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            outs.append(_run(lambda: sb_colour(sh, sb, view_dirs(means, campos), 3, backend="cpp"),
+                             [sh, sb, means], 0))
+    finally:
+        torch.set_num_threads(old)
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
