@@ -26,6 +26,10 @@ Ops (see ``OPS``; add an entry to benchmark another op):
 * ``render``: the full DP-GES training render, :func:`dpges.kernels.composite.render_dpges`
   (projection + SH colour + peel + splat + composite) with the stage-C loss
   L1(C, I) + 0.01 L1(C_s, I) + 0.08 mean(M (1 - T_K)^2), gradients to all primitive parameters.
+* ``projection``: :func:`~dpges.kernels.projection.project_surfels` and
+  :func:`~dpges.kernels.projection.project_gaussians` of the scene's primitives together; loss =
+  a fixed random weighting of every differentiable output (transmats, depths, means2d, normals;
+  means2d, conics, opacities, depths), gradients to means, quats, scales, opacities.
 * ``raster2dgs`` / ``raster3dgs``: the stage A/B sorted rasterizers on their own
   ``benchmark_case`` scenes (n = the size's Gaussian count); run only if the modules exist.
 
@@ -268,6 +272,25 @@ def op_render(size, backend):
     return forward, "projection + SH-3 colour + peel + splat + composite, stage-C loss"
 
 
+def op_projection(size, backend):
+    from dpges.kernels.projection import project_gaussians, project_surfels
+
+    W, H, ns, ng = size
+    s, gs, V, K, _, _ = make_scene(W, H, ns, ng)
+    leaves = [_leaf(t) for t in (s.means, s.quats, s.scales, gs.means, gs.quats, gs.scales, gs.opacities)]
+    wts = []
+
+    def forward():
+        sp = project_surfels(*leaves[:3], V, K, W, H, backend=backend)
+        gp = project_gaussians(*leaves[3:], V, K, W, H, backend=backend)
+        outs = (sp.transmats, sp.depths, sp.means2d, sp.normals, gp.means2d, gp.conics, gp.opacities, gp.depths)
+        if not wts:
+            wts.extend(_weights(tuple(o.shape), 10 + i) for i, o in enumerate(outs))
+        return sum((o * w).sum() for o, w in zip(outs, wts))
+
+    return forward, f"project_surfels ({ns}) + project_gaussians ({ng}), all differentiable outputs"
+
+
 def _op_raster(modname, fname):
     def build(size, backend):
         import importlib
@@ -293,7 +316,7 @@ def _module_exists(name):
     return (REPO / "dpges" / "kernels" / f"{name}.py").exists()
 
 
-OPS = {"peel": op_peel, "splat": op_splat, "render": op_render}
+OPS = {"peel": op_peel, "splat": op_splat, "render": op_render, "projection": op_projection}
 if _module_exists("raster2dgs"):
     OPS["raster2dgs"] = _op_raster("raster2dgs", "rasterize_2dgs")
 if _module_exists("raster3dgs"):

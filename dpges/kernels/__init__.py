@@ -6,7 +6,7 @@ with ``backend="auto"|"cpp"|"torch"`` (see ``_build.resolve_backend``).
 
 | op | module | formula lives in |
 |---|---|---|
-| surfel ray-splat transforms, Gaussian EWA projection | ``projection`` | spec §2.1, §2.2 |
+| surfel ray-splat transforms, Gaussian EWA projection | ``projection`` (+ ``csrc/projection_math.h``) | spec §2.1, §2.2 |
 | SH / spherical-beta colour | ``colour`` | spec §2.3 |
 | DP-GES surfel peel (k-buffer, T_k, C_s, D~, d_cull) | ``peel`` (+ ``csrc/peel_math.h``) | spec §4.1-4.3, §5 |
 | transmittance-modulated sort-free Gaussian splat | ``splat`` (+ ``csrc/splat_math.h``) | spec §4.3, §5 |

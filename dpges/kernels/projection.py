@@ -1,7 +1,16 @@
 """Projection of surfels (2DGS ray-splat transforms) and 3D Gaussians (EWA) into a camera.
 
-Pure PyTorch, device-agnostic, differentiable by autograd (the compiled backends import these
-functions unchanged: projection is per primitive and cheap next to the per-pixel passes).
+``project_surfels`` / ``project_gaussians`` validate their inputs and dispatch on ``backend``
+(``"auto"|"cpp"|"torch"``, see :func:`dpges.kernels._build.resolve_backend`):
+
+* the reference, ``_project_surfels_reference`` / ``_project_gaussians_reference``: pure PyTorch,
+  device-agnostic, differentiable by autograd w.r.t. every tensor input (viewmat and K included);
+* the compiled kernel (``_projection_cpp.py``, ``csrc/projection_math.h``, extension
+  ``dpges_projection``): C++17/OpenMP with a hand-written backward, gradients w.r.t. the
+  primitive parameters only.  It runs when the backend resolves to ``cpp`` *and* neither
+  ``viewmat`` nor ``K`` requires grad; otherwise the reference runs (also for ``backend="cpp"``,
+  since the compiled op has no camera gradient).  Both give the same radii and valid flags and
+  agree to rounding on everything else (tests/test_projection_cpp.py).
 
 Conventions (DESIGN.md, kernels contract): ``viewmat`` (4,4) is world->camera with OpenCV axes
 (+z forward); ``K`` (3,3) maps camera points to continuous pixel coordinates
@@ -22,6 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ._build import resolve_backend
+from ._projection_cpp import EXT, project_gaussians_cpp, project_surfels_cpp
 from .validate import check_camera, check_count, check_positive, check_same, check_tensor
 
 __all__ = [
@@ -97,6 +108,7 @@ def project_surfels(
     height: int,
     near: float = 0.2,
     cutoff: float = 3.4,
+    backend: str = "auto",
 ) -> SurfelProjection:
     """Project surfels (2D discs) into a camera (spec §2.1).
 
@@ -107,6 +119,7 @@ def project_surfels(
         viewmat: (4,4) world->camera.  K: (3,3) intrinsics.  width, height: image size.
         near: near plane on the centre depth.
         cutoff: local radius (scaled units) the screen box must contain (GES: 3.4 > sqrt(2 ln 255)).
+        backend: auto | cpp | torch (module doc: the compiled kernel needs viewmat, K without grad).
     Returns:
         :class:`SurfelProjection`.
 
@@ -126,7 +139,19 @@ def project_surfels(
     check_same([("means", means), ("quats", quats), ("scales", scales), ("viewmat", viewmat), ("K", K)])
     near = check_positive("near", near, allow_zero=True)
     cutoff = check_positive("cutoff", cutoff)
+    kind, ext = resolve_backend(backend, means, quats, scales, viewmat, K, ext=EXT)
+    if kind == "cpp" and not (viewmat.requires_grad or K.requires_grad):
+        M, depths, m2, radii, normals, valid = project_surfels_cpp(ext, means, quats, scales, viewmat, K, width,
+                                                                   height, near, cutoff)
+        return SurfelProjection(transmats=M, depths=depths, means2d=m2, radii=radii, normals=normals, valid=valid)
+    return _project_surfels_reference(means, quats, scales, viewmat, K, width, height, near, cutoff)
 
+
+def _project_surfels_reference(
+    means: Tensor, quats: Tensor, scales: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int, near: float,
+    cutoff: float,
+) -> SurfelProjection:
+    """The PyTorch reference of :func:`project_surfels` (inputs already validated)."""
     R = quat_to_rotmat(quats)
     Rc, tc = viewmat[:3, :3], viewmat[:3, 3]
     t_u = (R[:, :, 0] * scales[:, 0:1]) @ Rc.T
@@ -221,6 +246,7 @@ def project_gaussians(
     mip: float | None = 0.1,
     cutoff: float = 3.4,
     clamp: float = 1.3,
+    backend: str = "auto",
 ) -> GaussianProjection:
     """EWA projection of 3D Gaussians with the GES/Mip-Splatting 2D filter (spec §2.2).
 
@@ -232,6 +258,7 @@ def project_gaussians(
         mip: 2D filter variance added to Sigma2D (GES ``kernel_size = 0.1``); None = no filter.
         cutoff: radius in standard deviations of the screen box (3.4 as GES).
         clamp: J is evaluated with x/z, y/z clamped to +-clamp*tan(fov/2), tan(fovx/2) = W/(2 fx).
+        backend: auto | cpp | torch (module doc: the compiled kernel needs viewmat, K without grad).
     Returns:
         :class:`GaussianProjection`.
 
@@ -258,7 +285,20 @@ def project_gaussians(
     clamp = check_positive("clamp", clamp)
     if mip is not None:
         mip = check_positive("mip", mip, allow_zero=True)
+    kind, ext = resolve_backend(backend, means, quats, scales, opacities, viewmat, K, ext=EXT)
+    if kind == "cpp" and not (viewmat.requires_grad or K.requires_grad):
+        m2, conics, opac, depths, radii, valid = project_gaussians_cpp(ext, means, quats, scales, opacities, viewmat,
+                                                                       K, width, height, near, mip, cutoff, clamp)
+        return GaussianProjection(means2d=m2, conics=conics, opacities=opac, depths=depths, radii=radii, valid=valid)
+    return _project_gaussians_reference(means, quats, scales, opacities, viewmat, K, width, height, near, mip, cutoff,
+                                        clamp)
 
+
+def _project_gaussians_reference(
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmat: Tensor, K: Tensor, width: int,
+    height: int, near: float, mip: float | None, cutoff: float, clamp: float,
+) -> GaussianProjection:
+    """The PyTorch reference of :func:`project_gaussians` (inputs already validated)."""
     fx, fy = K[0, 0], K[1, 1]
     cx, cy = K[0, 2], K[1, 2]
     R = quat_to_rotmat(quats)
