@@ -28,15 +28,15 @@ PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
                   init_points=100_000, cap_a=1_000_000,
                   densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
-                  prune_surfels_every=1_000, sh_degree=3),
+                  prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0),
     "cpu": dict(iters_a=2_000, iters_b=1_500, iters_c=2_500, budget=50_000, checkpoint_every=500,
                 init_points=20_000, cap_a=25_000,
                 densify_until_a=1_500, eps_recompute_at=500, split_every=500, add_every=250,
-                prune_surfels_every=250, sh_degree=3),
+                prune_surfels_every=250, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6),
     "tiny": dict(iters_a=120, iters_b=120, iters_c=120, budget=4_000, checkpoint_every=60,
                  init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
-                 prune_surfels_every=40, sh_degree=1),
+                 prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6),
 }
 
 MODES: dict[str, dict] = {
@@ -103,6 +103,13 @@ class TrainConfig:
     """Colour model: sb (spherical beta, 2 lobes) or sh (degree 3) (default: mode)."""
     gaussian_init: Optional[Literal["mcmc", "ges"]] = None
     """Gaussians from stage B MCMC, or from the leftover 2DGS splats as GES does (default: mode)."""
+    lr_scale_c: Optional[float] = None
+    """Multiplier on the stage-C learning rates of Gaussian positions and opacities (default: preset;
+    1 for paper, >1 for short schedules, whose few iterations cannot move them far enough otherwise)."""
+    surfel_scale_c: Optional[float] = None
+    """Multiply the stage-A surfel scales when stage C starts (default: preset; paper 1 = copy them).
+    A 2DGS splat of opacity 0.9 falls below alpha 0.5 at 1.1 sigma, the w = 30 disc stays opaque to
+    2.6 sigma: shrinking keeps the hand-over render closer to stage A's, which a short stage C needs."""
     lambda_s: float = 0.01
     """Weight of L_s (surfel-only L1)."""
     lambda_scale: Optional[float] = None

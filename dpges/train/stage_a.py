@@ -283,9 +283,9 @@ class StageA:
         f = self.store.prefix(PREFIX)
         deg = self.schedule.sh_degree_at(self.iteration, self.max_sh) if sh_degree is None else sh_degree
         proj = project_surfels(f["means"], f["quats"], torch.exp(f["log_scales"]), V, K, w, h, near=NEAR,
-                               cutoff=CUTOFF)
+                               cutoff=CUTOFF, backend=self.cfg.backend)
         sh = torch.cat([f["sh_dc"], f["sh_rest"]], 1)
-        colours = sh_colour(sh, view_dirs(f["means"], campos), deg)
+        colours = sh_colour(sh, view_dirs(f["means"], campos), deg, backend=self.cfg.backend)
         out = rasterize_2dgs(proj.transmats, colours, torch.sigmoid(f["opacity_raw"]), proj.depths, proj.means2d,
                              proj.radii, proj.normals, proj.valid, w, h, background=self.background,
                              means2d_grad_sink=sink, backend=self.cfg.backend)

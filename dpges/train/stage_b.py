@@ -176,8 +176,8 @@ class StageB:
         dirs = view_dirs(means, campos)
         sh = torch.cat([s["g.sh_dc"], s["g.sh_rest"]], 1) if "g.sh_rest" in s.tensors else s["g.sh_dc"]
         if self.colour == "sb":
-            return sb_colour(sh, s["g.sb"], dirs, sh_degree=0)
-        return sh_colour(sh, dirs, degree)
+            return sb_colour(sh, s["g.sb"], dirs, sh_degree=0, backend=self.cfg.backend)
+        return sh_colour(sh, dirs, degree, backend=self.cfg.backend)
 
     def render(self, camera, *, degree: int | None = None):
         """Render the current Gaussians into ``camera``.
@@ -193,7 +193,7 @@ class StageB:
         op = torch.sigmoid(s["g.opacity_raw"])
         scales = torch.exp(s["g.log_scales"])
         proj = project_gaussians(s["g.means"], s["g.quats"], scales, op, viewmat, K, camera.width, camera.height,
-                                 mip=MIP)
+                                 mip=MIP, backend=self.cfg.backend)
         colours = self._colours(s["g.means"], camera_position(viewmat), degree)
         out = rasterize_3dgs(proj.means2d, proj.conics, proj.opacities, colours, proj.depths, proj.radii, proj.valid,
                              camera.width, camera.height, background=self.background, backend=self.cfg.backend)

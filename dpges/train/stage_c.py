@@ -15,6 +15,14 @@ and Adam.  Scheduled operations (all from ``cfg``; the paper preset uses the spe
 | every add_every, from 3·add_every, until budget, i ≤ 0.8·total | error-driven Gaussian addition  |
 | every split_every (if cfg.split), i ≤ 0.8·total    | split Gaussians larger than 2·ε̄              |
 
+Short schedules (the ``cpu`` preset; both are deviations from the paper, whose values the
+``paper`` preset keeps): ``lr_scale_c`` multiplies the Gaussian position and opacity learning
+rates (the spec's rates are tuned for 25k iterations; at 2.5k a Gaussian can move its linear
+opacity by at most ~0.6), and ``surfel_scale_c`` shrinks the stage-A surfels at hand-over (the
+w = 30 disc is opaque to 2.6σ where the 2DGS splat it came from was half transparent beyond
+~1.1σ).  On lego 200×200 (cpu preset, same stage A/B results): test PSNR 27.96 (1, 1) ->
+28.30 (lr ×5) -> 28.77 (lr ×5, surfels ×0.6); the hand-over render itself rose 21.9 -> 24.5 dB.
+
 Coverage threshold: GES uses 4 px (synthetic) / 16 px (real) at its training resolution; we
 scale it by the image area relative to 800x800 (so at 200x200 only surfels that are never the
 first layer are pruned).  This scaling is our choice (the paper trains at full resolution).
@@ -57,6 +65,7 @@ class StageC:
                  gaussians: GaussianSet | None = None):
         self.cfg, self.data, self.device = cfg, data, torch.device(device)
         self.total = int(cfg.iters_c)
+        self.lr_scale = float(cfg.lr_scale_c if cfg.lr_scale_c is not None else 1.0)
         self.iteration = 0
         self.gen = torch.Generator().manual_seed(cfg.seed * 7919 + 3)
         self.sampler = ViewSampler(len(data.train), seed=cfg.seed * 7919 + 3)
@@ -79,7 +88,10 @@ class StageC:
         if len(surfels) == 0:
             raise TrainingError("stage C got no surfels from stage A (no splat reached opacity > 0.8); "
                                 "train stage A longer (--iters-a) or check the data")
-        surfels = to_colour_model(surfels.detach().clone(), cfg.colour, sh_degree=cfg.sh_degree, lobe_rgb=-0.5,
+        surfels = surfels.detach().clone()
+        if cfg.surfel_scale_c is not None and cfg.surfel_scale_c != 1.0:
+            surfels.log_scales = surfels.log_scales + math.log(cfg.surfel_scale_c)
+        surfels = to_colour_model(surfels, cfg.colour, sh_degree=cfg.sh_degree, lobe_rgb=-0.5,
                                   generator=self.gen)
         gaussians = gaussians.detach().clone().switch_to_linear_opacity()
         gaussians = to_colour_model(gaussians, cfg.colour, sh_degree=cfg.sh_degree, lobe_rgb=-0.5,
@@ -96,10 +108,10 @@ class StageC:
         self._reset_stats()
 
     def _lrs(self, t: dict) -> dict[str, float]:
-        ext = self.extent
-        lrs = {"s.means": 1.6e-6 * ext, "g.means": 1.6e-5 * ext,
+        ext, k = self.extent, self.lr_scale
+        lrs = {"s.means": 1.6e-6 * ext, "g.means": 1.6e-5 * ext * k,
                "s.quats": 1e-3, "g.quats": 1e-3, "s.log_scales": 5e-3, "g.log_scales": 5e-3,
-               "g.opacity_raw": 2.5e-4, "s.sh_dc": 2.5e-3, "g.sh_dc": 2.5e-3,
+               "g.opacity_raw": 2.5e-4 * k, "s.sh_dc": 2.5e-3, "g.sh_dc": 2.5e-3,
                "s.sh_rest": 1.25e-4, "g.sh_rest": 1.25e-4, "s.sb": 2.5e-3, "g.sb": 2.5e-3}
         return {k: v for k, v in lrs.items() if k in t}
 
@@ -138,7 +150,8 @@ class StageC:
     def step(self) -> dict:
         cfg, store = self.cfg, self.store
         j = self.iteration
-        store.set_lr("g.means", exp_lr(j, 1.6e-5 * self.extent, 1.6e-6 * self.extent, self.total))
+        k = self.lr_scale
+        store.set_lr("g.means", exp_lr(j, 1.6e-5 * self.extent * k, 1.6e-6 * self.extent * k, self.total))
         view = self.data.train[self.sampler.next()]
         gt = self.data.image(view).to(self.device)
         track = bool(self.cfg.contrib_prune) and j < self.contrib_until
