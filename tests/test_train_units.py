@@ -133,3 +133,43 @@ def test_config_resolve_presets_and_modes():
     assert cfg2.num_layers == 2
     with pytest.raises(ValueError, match="num-layers"):
         TrainConfig(data="d", out="o", num_layers=5).resolve()
+
+
+def _handover_stage(**cfg_kw):
+    from types import SimpleNamespace
+
+    from dpges.scene.params import GaussianSet, SurfelSet
+    from dpges.train.stage_c import StageC
+
+    g = torch.Generator().manual_seed(0)
+    ns, ng = 20, 30
+    surfels = SurfelSet(means=torch.randn(ns, 3, generator=g), quats=torch.randn(ns, 4, generator=g),
+                        log_scales=torch.log(0.02 + 0.05 * torch.rand(ns, 2, generator=g)),
+                        sh=torch.randn(ns, 16, 3, generator=g), eps=torch.zeros(ns))
+    gaussians = GaussianSet(means=torch.randn(ng, 3, generator=g), quats=torch.randn(ng, 4, generator=g),
+                            log_scales=torch.randn(ng, 3, generator=g) - 3, opacity_raw=torch.randn(ng, generator=g),
+                            sh=torch.randn(ng, 16, 3, generator=g), opacity_activation="sigmoid")
+    cam = SimpleNamespace(width=64, height=48)
+    data = SimpleNamespace(train=[SimpleNamespace(camera=cam)] * 3, scene_extent=2.0, background=(1.0, 1.0, 1.0),
+                           bounded=True)
+    cfg = TrainConfig(data="d", out="o", **cfg_kw).resolve(bounded=True)
+    return StageC(cfg, data, "cpu", surfels=surfels, gaussians=gaussians), surfels
+
+
+def test_stage_c_handover_scales_and_learning_rates():
+    # paper preset: surfel scales copied, the spec's learning rates
+    paper, surfels = _handover_stage(preset="paper")
+    assert torch.equal(paper.store["s.log_scales"], surfels.log_scales)
+    assert paper.store.get_lr("g.opacity_raw") == pytest.approx(2.5e-4)
+    assert paper.store.get_lr("g.means") == pytest.approx(1.6e-5 * 2.0)
+    # cpu preset: surfels shrunk by 0.6 before eps is computed, Gaussian position/opacity lr x5
+    cpu, _ = _handover_stage(preset="cpu")
+    assert cpu.cfg.surfel_scale_c == 0.6 and cpu.cfg.lr_scale_c == 5.0
+    assert torch.allclose(cpu.store["s.log_scales"], surfels.log_scales + math.log(0.6))
+    assert torch.allclose(cpu.store["s.eps"], compute_margin(surfels.means, 0.6 * surfels.scales(), factor=2.0,
+                                                             smooth=True))
+    assert cpu.store.get_lr("g.opacity_raw") == pytest.approx(5 * 2.5e-4)
+    assert cpu.store.get_lr("g.means") == pytest.approx(5 * 1.6e-5 * 2.0)
+    # surfel and colour rates are not scaled
+    assert cpu.store.get_lr("s.means") == paper.store.get_lr("s.means")
+    assert cpu.store.get_lr("g.sh_dc") == paper.store.get_lr("g.sh_dc")
