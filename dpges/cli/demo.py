@@ -33,9 +33,9 @@ class DemoConfig:
     """Random seed of the scene generator and of training."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
     """Training preset (tiny: a one-minute smoke run)."""
-    schedule: float = 0.5
+    schedule: float = 0.3
     """Fraction of the preset's iteration counts and intervals to train (1.0: the whole cpu
-    preset, ~2x longer; 0.5 keeps the demo, first kernel compilation included, near 10 minutes
+    preset, ~3x longer; 0.3 keeps the demo, first kernel compilation included, under 10 minutes
     on 2 cores)."""
 
 

@@ -29,10 +29,13 @@ PRESETS: dict[str, dict] = {
                   init_points=100_000, cap_a=1_000_000,
                   densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
                   prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0),
-    "cpu": dict(iters_a=2_000, iters_b=1_500, iters_c=2_500, budget=50_000, checkpoint_every=500,
+    # cpu: measured on lego 200x200 (stage C of benchmarks/train_lego.py): stage A is cheap and
+    # decides the surfels (2000 -> 3500 iterations: 2DGS test PSNR 28.7 -> 30.0 dB), stage C keeps
+    # improving past 2500 (28.7 -> 29.1 dB at 4000), stage B costs most per iteration.
+    "cpu": dict(iters_a=4_000, iters_b=1_500, iters_c=5_000, budget=50_000, checkpoint_every=500,
                 init_points=20_000, cap_a=25_000,
-                densify_until_a=1_500, eps_recompute_at=500, split_every=500, add_every=250,
-                prune_surfels_every=250, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6),
+                densify_until_a=3_000, eps_recompute_at=1_000, split_every=1_000, add_every=500,
+                prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6),
     "tiny": dict(iters_a=120, iters_b=120, iters_c=120, budget=4_000, checkpoint_every=60,
                  init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
