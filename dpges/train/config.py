@@ -49,8 +49,11 @@ MODES: dict[str, dict] = {
                  eps_smooth=True, contrib_prune=False),
     "base": dict(colour="sh", gaussian_init="ges", num_layers=3, rim_weight=30.0, trans_grad=True, split=True,
                  eps_smooth=True, contrib_prune=True),
+    # lambda_scale 0: L_scale is a DP-GES loss, not GES's; with w = 255 the clamp gate passes no
+    # geometry gradient, so Adam turned the lone 1e-5 L_scale gradient into full-rate shrinking and
+    # the size/coverage prune removed every surfel (7770 -> 1 on lego, 5000 stage-C iterations)
     "ges": dict(colour="sh", gaussian_init="ges", num_layers=1, rim_weight=255.0, trans_grad=False, split=False,
-                eps_smooth=False, contrib_prune=True),
+                eps_smooth=False, contrib_prune=True, lambda_scale=0.0),
 }
 
 
@@ -116,7 +119,7 @@ class TrainConfig:
     lambda_s: float = 0.01
     """Weight of L_s (surfel-only L1)."""
     lambda_scale: Optional[float] = None
-    """Weight of L_scale (default: 1e-5 bounded / 5e-5 unbounded scenes)."""
+    """Weight of L_scale (default: 1e-5 bounded / 5e-5 unbounded scenes; 0 in ges mode)."""
     lambda_t: float = 0.08
     """Weight of L_t (transmittance)."""
     geo: bool = False
