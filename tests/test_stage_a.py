@@ -204,9 +204,14 @@ def test_schedule_rule(tmp_path):
     assert paper.reset_at(3000, False) and paper.reset_at(12000, False) and not paper.reset_at(15000, False)
     assert paper.reset_at(500, True) and not paper.reset_at(500, False)
     assert paper.sh_degree_at(999, 3) == 0 and paper.sh_degree_at(2000, 3) == 2 and paper.sh_degree_at(9000, 3) == 3
-    cpu = StageASchedule.from_config(TrainConfig(data=tmp_path, out=tmp_path, preset="cpu").resolve(True))
+    preset = StageASchedule.from_config(TrainConfig(data=tmp_path, out=tmp_path, preset="cpu").resolve(True))
+    assert (preset.densify_from, preset.reset_interval, preset.xyz_lr_steps, preset.densify_until) == tuple(
+        round(v * PRESETS["cpu"]["iters_a"] / 20000) for v in (500, 3000, 30000)) + (PRESETS["cpu"]["densify_until_a"],)
+    # a short schedule: every interval scales with iters_a / 20000
+    cpu = StageASchedule.from_config(TrainConfig(data=tmp_path, out=tmp_path, preset="cpu", iters_a=2000,
+                                                 densify_until_a=1500).resolve(True))
     assert (cpu.densify_from, cpu.densify_interval, cpu.reset_interval, cpu.sh_interval, cpu.normal_from,
-            cpu.xyz_lr_steps) == tuple(round(v * PRESETS["cpu"]["iters_a"] / 20000) for v in (500, 100, 3000, 1000, 7000, 30000))
+            cpu.xyz_lr_steps) == (50, 10, 300, 100, 700, 3000)
     assert cpu.reset_at(1200, False) and not cpu.reset_at(1500, False)  # 1500 >= densify_until
     # Guard: no densify within 100 iterations after a reset (white: at 50, then at 300, 600, ...).
     assert not cpu.densify_at(60, True) and cpu.densify_at(60, False) and cpu.densify_at(150, True)
