@@ -20,8 +20,10 @@ Short schedules (the ``cpu`` preset; both are deviations from the paper, whose v
 rates (the spec's rates are tuned for 25k iterations; at 2.5k a Gaussian can move its linear
 opacity by at most ~0.6), and ``surfel_scale_c`` shrinks the stage-A surfels at hand-over (the
 w = 30 disc is opaque to 2.6σ where the 2DGS splat it came from was half transparent beyond
-~1.1σ).  On lego 200×200 (cpu preset, same stage A/B results): test PSNR 27.96 (1, 1) ->
-28.30 (lr ×5) -> 28.77 (lr ×5, surfels ×0.6); the hand-over render itself rose 21.9 -> 24.5 dB.
+~1.1σ).  On lego 200×200 (A 2000 / B 1500 / C 2500 iterations, same stage A/B results): test
+PSNR 27.96 (1, 1) -> 28.30 (lr ×5) -> 28.77 (lr ×5, surfels ×0.6); the hand-over render itself
+rose 21.9 -> 24.5 dB.  The hand-over still loses ~5 dB against stage A's own 2DGS render (30.0
+dB after 3500 iterations), which stage C has to win back: see benchmarks/results/train_lego_cpu.json.
 
 Coverage threshold: GES uses 4 px (synthetic) / 16 px (real) at its training resolution; we
 scale it by the image area relative to 800x800 (so at 200x200 only surfels that are never the
