@@ -50,28 +50,34 @@ void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, Lobe
     }
 }
 
+// Per primitive n: the SH basis Y, the SH colour c0 = 0.5 + sum_i Y_i k_i and the colour before
+// the final clamp, c = c0 (SH) or max(0, c0) + sum_l rho_l lobe_l (SB); shared by forward and backward.
+template <typename T>
+inline void colour_terms(int64_t n, int deg, const T* sh, int64_t C, bool has_sb, int64_t L, const T* dirs,
+                         const LobeTerms<T>& lt, T* Y, T* c0, T* c) {
+    const int nb = (deg + 1) * (deg + 1);
+    sh_basis<T>(deg, dirs[3 * n], dirs[3 * n + 1], dirs[3 * n + 2], Y);
+    const T* k = sh + n * C * 3;
+    for (int ch = 0; ch < 3; ++ch) c0[ch] = T(0.5);
+    for (int i = 0; i < nb; ++i)
+        for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * k[3 * i + ch];
+    for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch];
+    if (!has_sb) return;
+    for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch] > T(0) ? c0[ch] : T(0);
+    for (int64_t l = 0; l < L; ++l)
+        for (int ch = 0; ch < 3; ++ch) c[ch] += lt.rho[3 * (n * L + l) + ch] * lt.lobe[n * L + l];
+}
+
 // out (N,3) = SH colour (sb empty) or SB colour.
 template <typename T>
 void colour_forward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
                          bool clamp, T* out) {
-    const int nb = (deg + 1) * (deg + 1);
     LobeTerms<T> lt;
     if (sb) sb_lobes<T>(sb, dirs, N, L, false, lt);
-    const T *lobe_v = lt.lobe.data(), *rho_v = lt.rho.data();
 #pragma omp parallel for schedule(static)
     for (int64_t n = 0; n < N; ++n) {
-        const T x = dirs[3 * n], y = dirs[3 * n + 1], z = dirs[3 * n + 2];
-        T Y[kMaxCoeffs];
-        sh_basis<T>(deg, x, y, z, Y);
-        const T* k = sh + n * C * 3;
-        T c[3] = {T(0.5), T(0.5), T(0.5)};
-        for (int i = 0; i < nb; ++i)
-            for (int ch = 0; ch < 3; ++ch) c[ch] += Y[i] * k[3 * i + ch];
-        if (sb != nullptr) {
-            for (int ch = 0; ch < 3; ++ch) c[ch] = c[ch] > T(0) ? c[ch] : T(0);
-            for (int64_t l = 0; l < L; ++l)
-                for (int ch = 0; ch < 3; ++ch) c[ch] += rho_v[3 * (n * L + l) + ch] * lobe_v[n * L + l];
-        }
+        T Y[kMaxCoeffs], c0[3], c[3];
+        colour_terms<T>(n, deg, sh, C, sb != nullptr, L, dirs, lt, Y, c0, c);
         for (int ch = 0; ch < 3; ++ch) out[3 * n + ch] = (clamp && c[ch] < T(0)) ? T(0) : c[ch];
     }
 }
@@ -85,21 +91,14 @@ void colour_backward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const 
 #pragma omp parallel for schedule(static)
     for (int64_t n = 0; n < N; ++n) {
         const T x = dirs[3 * n], y = dirs[3 * n + 1], z = dirs[3 * n + 2];
-        T Y[kMaxCoeffs];
-        sh_basis<T>(deg, x, y, z, Y);
         const T* k = sh + n * C * 3;
-        T c0[3] = {T(0.5), T(0.5), T(0.5)};
-        for (int i = 0; i < nb; ++i)
-            for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * k[3 * i + ch];
+        T Y[kMaxCoeffs], c0[3], c[3];
+        colour_terms<T>(n, deg, sh, C, sb != nullptr, L, dirs, lt, Y, c0, c);
         T g[3] = {g_out[3 * n], g_out[3 * n + 1], g_out[3 * n + 2]};
         T dd[3] = {T(0), T(0), T(0)};
         if (sb != nullptr) {
             // the final clamp and the c0 clamp gate the gradient (torch's clamp passes it where the
             // input is >= the bound)
-            T c[3];
-            for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch] > T(0) ? c0[ch] : T(0);
-            for (int64_t l = 0; l < L; ++l)
-                for (int ch = 0; ch < 3; ++ch) c[ch] += lt.rho[3 * (n * L + l) + ch] * lt.lobe[n * L + l];
             for (int ch = 0; ch < 3; ++ch)
                 if (c[ch] < T(0)) g[ch] = T(0);
             for (int64_t l = 0; l < L; ++l) {

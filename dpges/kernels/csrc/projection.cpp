@@ -178,14 +178,18 @@ void gaussians_backward_impl(const Camera<T>& cam, const GaussOpts<T>& op, const
     }
 }
 
+void check_opacities(const Tensor& opacities, const Tensor& means) {
+    TORCH_CHECK(opacities.dim() == 1 && opacities.size(0) == means.size(0) && opacities.is_contiguous() &&
+                    opacities.scalar_type() == means.scalar_type(),
+                "opacities must be contiguous (N,) of the dtype of means");
+}
+
 std::vector<Tensor> gaussians_forward(Tensor means, Tensor quats, Tensor scales, Tensor opacities, Tensor viewmat,
                                       Tensor K, int64_t width, int64_t height, double near, double cutoff,
                                       bool has_mip, double mip, double lim_x, double lim_y) {
     check_common(means, quats, scales, 3, viewmat, K);
     const int64_t N = means.size(0);
-    TORCH_CHECK(opacities.dim() == 1 && opacities.size(0) == N && opacities.is_contiguous() &&
-                    opacities.scalar_type() == means.scalar_type(),
-                "opacities must be contiguous (N,) of the dtype of means");
+    check_opacities(opacities, means);
     auto opt = means.options();
     Tensor m2 = torch::empty({N, 2}, opt), conics = torch::empty({N, 3}, opt), opac = torch::empty({N}, opt);
     Tensor depths = torch::empty({N}, opt), radii = torch::empty({N}, opt);
@@ -208,9 +212,7 @@ std::vector<Tensor> gaussians_backward(Tensor means, Tensor quats, Tensor scales
                                        Tensor g_m2, Tensor g_conics, Tensor g_opac, Tensor g_depths) {
     check_common(means, quats, scales, 3, viewmat, K);
     const int64_t N = means.size(0);
-    TORCH_CHECK(opacities.dim() == 1 && opacities.size(0) == N && opacities.is_contiguous() &&
-                    opacities.scalar_type() == means.scalar_type(),
-                "opacities must be contiguous (N,) of the dtype of means");
+    check_opacities(opacities, means);
     TORCH_CHECK(valid.numel() == N && valid.scalar_type() == torch::kBool && valid.is_contiguous(),
                 "valid must be contiguous bool (N,)");
     const Tensor gm = grad_or_zeros(g_m2, means, {N, 2}, "means2d");
