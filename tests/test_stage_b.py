@@ -326,6 +326,33 @@ def test_initialisation(scene, tmp_path):
     assert "g.sb" not in sh.store.tensors
 
 
+def test_splat_points_initialisation(scene, tmp_path):
+    """init_b = "splats": stage A's surfel and leftover centres, colours clip(0.5 + C0 DC, 0, 1)."""
+    from dpges.kernels.colour import SH_C0
+    from dpges.scene.params import GaussianSet, SurfelSet
+    from dpges.train.stage_a import StageAResult
+    from dpges.train.stage_b import splat_points
+
+    g = torch.Generator().manual_seed(3)
+    ns, ng = 7, 5
+    surf = SurfelSet(means=torch.randn(ns, 3, generator=g), quats=torch.randn(ns, 4, generator=g),
+                     log_scales=torch.randn(ns, 2, generator=g), sh=3 * torch.randn(ns, 4, 3, generator=g),
+                     eps=torch.zeros(ns))
+    left = GaussianSet(means=torch.randn(ng, 3, generator=g), quats=torch.randn(ng, 4, generator=g),
+                       log_scales=torch.randn(ng, 3, generator=g), opacity_raw=torch.randn(ng, generator=g),
+                       sh=3 * torch.randn(ng, 4, 3, generator=g))
+    res = StageAResult(surfels=surf, leftovers=left, stats={})
+    pts, cols = splat_points(res)
+    np.testing.assert_array_equal(pts, torch.cat([surf.means, left.means]).numpy())
+    want = np.clip(0.5 + SH_C0 * torch.cat([surf.sh[:, 0], left.sh[:, 0]]).numpy(), 0.0, 1.0)
+    np.testing.assert_allclose(cols, want, rtol=0, atol=1e-6)
+    assert cols.min() == 0.0 and cols.max() == 1.0  # 3 randn DCs leave [0, 1] both ways: the clip acts
+    # StageB starts from the given points, not the dataset's
+    st = StageB(_cfg(scene, tmp_path, init_b="splats"), scene, "cpu", points=(pts, cols))
+    torch.testing.assert_close(st.store["g.means"], torch.from_numpy(pts).float())
+    torch.testing.assert_close(st.store["g.log_scales"][:, 0], torch.from_numpy(init_log_scales(pts)).float())
+
+
 def test_no_points_is_a_clear_error(scene, tmp_path):
     import copy
 

@@ -28,18 +28,20 @@ PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
                   init_points=100_000, cap_a=1_000_000,
                   densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
-                  prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0),
+                  prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0, init_b="points"),
     # cpu: measured on lego 200x200 (stage C of benchmarks/train_lego.py): stage A is cheap and
     # decides the surfels (2000 -> 3500 iterations: 2DGS test PSNR 28.7 -> 30.0 dB), stage C keeps
-    # improving past 2500 (28.7 -> 29.1 dB at 4000), stage B costs most per iteration.
+    # improving past 2500 (28.7 -> 29.1 dB at 4000), stage B costs most per iteration.  Stage B
+    # from stage A's splats instead of the random points (init_b): B 624 -> 333 s, its sorted test
+    # render 27.2 -> 30.9 dB, the full model 29.75 -> 30.52 dB (A 4000 / B 1500 / C 5000).
     "cpu": dict(iters_a=4_000, iters_b=1_500, iters_c=5_000, budget=50_000, checkpoint_every=500,
                 init_points=20_000, cap_a=25_000,
                 densify_until_a=3_000, eps_recompute_at=1_000, split_every=1_000, add_every=500,
-                prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6),
+                prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),
     "tiny": dict(iters_a=120, iters_b=120, iters_c=120, budget=4_000, checkpoint_every=60,
                  init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
-                 prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6),
+                 prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),
 }
 
 MODES: dict[str, dict] = {
@@ -109,6 +111,10 @@ class TrainConfig:
     """Colour model: sb (spherical beta, 2 lobes) or sh (degree 3) (default: mode)."""
     gaussian_init: Optional[Literal["mcmc", "ges"]] = None
     """Gaussians from stage B MCMC, or from the leftover 2DGS splats as GES does (default: mode)."""
+    init_b: Optional[Literal["points", "splats"]] = None
+    """Where stage B's Gaussians start (default: preset): points = the dataset's initial points (SfM,
+    or random for NeRF-Synthetic; the paper), splats = the centres and colours of stage A's 2DGS
+    splats, which sit on the surfaces already, so a short stage B is not spent condensing fog."""
     lr_scale_c: Optional[float] = None
     """Multiplier on the stage-C learning rates of Gaussian positions and opacities (default: preset;
     1 for paper, >1 for short schedules, whose few iterations cannot move them far enough otherwise)."""

@@ -69,9 +69,10 @@ def _make_stage(name: str, cfg: TrainConfig, data, device, results: dict):
 
         return StageA(cfg, data, device)
     if name == "B":
-        from .stage_b import StageB
+        from .stage_b import StageB, splat_points
 
-        return StageB(cfg, data, device)
+        points = splat_points(results["A"]) if cfg.init_b == "splats" else None
+        return StageB(cfg, data, device, points=points)
     from .stage_c import StageC
 
     a = results["A"]

@@ -1,7 +1,8 @@
 """Stage B: Gaussian initialisation with DBS-MCMC, its Beta kernel replaced by a Gaussian (spec §8.2).
 
-Initialisation (from ``data.points`` / ``data.colors``, at most ``cap_B`` of them, subsampled
-with the stage generator when there are more):
+Initialisation (from ``data.points`` / ``data.colors``, or with ``cfg.init_b = "splats"`` from
+stage A's splat centres and DC colours (:func:`splat_points`); at most ``cap_B`` of them,
+subsampled with the stage generator when there are more):
 
 * isotropic log-scale log sqrt(mean of the squared distances to the 3 nearest neighbours)
   (3DGS/3DGS-MCMC ``distCUDA2``; floor 1e-7 on the mean square), identity rotation,
@@ -48,7 +49,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from dpges.kernels.colour import sb_colour, sh_colour, view_dirs
+from dpges.kernels.colour import sb_colour, sh_colour, sh_to_rgb, view_dirs
 from dpges.kernels.projection import camera_position, project_gaussians
 from dpges.kernels.raster3dgs import rasterize_3dgs
 from dpges.scene.params import GaussianSet, num_sh_coeffs, rgb_to_sh
@@ -94,6 +95,19 @@ def init_log_scales(points: np.ndarray) -> np.ndarray:
     return 0.5 * np.log(np.maximum(d2, 1e-7))
 
 
+def splat_points(stage_a_result) -> tuple[np.ndarray, np.ndarray]:
+    """Stage A's splats (surfels and leftovers) as an initial point cloud for stage B.
+
+    Returns ``(points, colours)``: (N, 3) centres and (N, 3) view-independent colours
+    clip(0.5 + C0 · DC, 0, 1), surfels first.  A deviation from the paper (which starts stage B
+    from the dataset's points) for short schedules: on NeRF-Synthetic those are random points
+    in a box, which 1.5k MCMC iterations leave as fog (median opacity 0.06 on lego)."""
+    parts = [stage_a_result.surfels, stage_a_result.leftovers]
+    pts = torch.cat([p.means.detach().float().cpu() for p in parts])
+    cols = torch.cat([sh_to_rgb(p.sh[:, 0].detach().float().cpu()) for p in parts]).clamp(0.0, 1.0)
+    return pts.numpy(), cols.numpy()
+
+
 class StageB:
     """Gaussian-kernel MCMC training of 3D Gaussians (see the module doc).
 
@@ -101,11 +115,14 @@ class StageB:
         cfg: resolved :class:`TrainConfig` (uses iters_b, budget, colour, sh_degree, seed, backend).
         data: :class:`SceneData` (train views, points, colours, background, extent).
         device: torch device of the parameters.
+        points: optional ``(points, colours)`` to start from instead of ``data.points`` /
+            ``data.colors`` (:func:`splat_points`).
     """
 
     name = "B"
 
-    def __init__(self, cfg: TrainConfig, data, device: torch.device):
+    def __init__(self, cfg: TrainConfig, data, device: torch.device,
+                 points: tuple[np.ndarray, np.ndarray] | None = None):
         self.cfg, self.data, self.device = cfg, data, torch.device(device)
         self.total = int(cfg.iters_b)
         self.iteration = 0
@@ -119,13 +136,15 @@ class StageB:
             raise ValueError(f"stage B: unknown colour model {self.colour!r} (expected 'sb' or 'sh')")
         self.max_sh = 0 if self.colour == "sb" else int(cfg.sh_degree)
         self.sched = mcmc_schedule(self.total)
+        self._points = points
         t = self._initial_tensors()
         self.store = ParamStore(t, self._lrs(t))
 
     # -- set-up ----------------------------------------------------------------------------
     def _initial_tensors(self) -> dict[str, torch.Tensor]:
-        pts = np.asarray(self.data.points, dtype=np.float32).reshape(-1, 3)
-        cols = np.asarray(self.data.colors, dtype=np.float32).reshape(-1, 3)
+        pts, cols = self._points if self._points is not None else (self.data.points, self.data.colors)
+        pts = np.asarray(pts, dtype=np.float32).reshape(-1, 3)
+        cols = np.asarray(cols, dtype=np.float32).reshape(-1, 3)
         if pts.shape[0] == 0:
             raise TrainingError(f"stage B: the scene {self.data.root} has no initial points; "
                                 "give a points3d.ply / sparse model or use random points (--init-points)")
