@@ -124,7 +124,7 @@ def test_checkpoint_atomic_and_errors(tmp_path):
 
 def test_config_resolve_presets_and_modes():
     cfg = TrainConfig(data="d", out="o").resolve(bounded=True)
-    assert cfg.iters_c == 5000 and cfg.colour == "sb" and cfg.num_layers == 3 and cfg.lambda_scale == 1e-5
+    assert cfg.iters_c == 8000 and cfg.colour == "sb" and cfg.num_layers == 3 and cfg.lambda_scale == 1e-5
     assert TrainConfig(data="d", out="o", mode="base").resolve(bounded=False).lambda_scale == 5e-5
     ges = TrainConfig(data="d", out="o", mode="ges").resolve(bounded=False)
     assert ges.rim_weight == 255.0 and ges.num_layers == 1 and ges.trans_grad is False and ges.colour == "sh"

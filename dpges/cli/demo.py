@@ -33,10 +33,10 @@ class DemoConfig:
     """Random seed of the scene generator and of training."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
     """Training preset (tiny: a one-minute smoke run)."""
-    schedule: float = 0.3
+    schedule: float = 0.25
     """Fraction of the preset's iteration counts and intervals to train (1.0: the whole cpu
-    preset, ~3x longer; 0.3 keeps the demo, first kernel compilation included, under 10 minutes
-    on 2 cores)."""
+    preset, ~4x longer; 0.25 (A 1000 / B 375 / C 2000 iterations) keeps the demo, first kernel
+    compilation included, under 10 minutes on 2 cores)."""
 
 
 #: TrainConfig fields counted in iterations, scaled together by ``--schedule``

@@ -33,8 +33,9 @@ PRESETS: dict[str, dict] = {
     # decides the surfels (2000 -> 3500 iterations: 2DGS test PSNR 28.7 -> 30.0 dB), stage C keeps
     # improving past 2500 (28.7 -> 29.1 dB at 4000), stage B costs most per iteration.  Stage B
     # from stage A's splats instead of the random points (init_b): B 624 -> 333 s, its sorted test
-    # render 27.2 -> 30.9 dB, the full model 29.75 -> 30.52 dB (A 4000 / B 1500 / C 5000).
-    "cpu": dict(iters_a=4_000, iters_b=1_500, iters_c=5_000, budget=50_000, checkpoint_every=500,
+    # render 27.2 -> 30.9 dB, the full model 29.75 -> 30.52 dB (A 4000 / B 1500 / C 5000), and
+    # 31.17 dB with C 8000 (the time the cheaper stage B saved; ~35 min at 1 thread beside a 2nd run).
+    "cpu": dict(iters_a=4_000, iters_b=1_500, iters_c=8_000, budget=50_000, checkpoint_every=500,
                 init_points=20_000, cap_a=25_000,
                 densify_until_a=3_000, eps_recompute_at=1_000, split_every=1_000, add_every=500,
                 prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),

@@ -24,6 +24,8 @@ w = 30 disc is opaque to 2.6σ where the 2DGS splat it came from was half transp
 PSNR 27.96 (1, 1) -> 28.30 (lr ×5) -> 28.77 (lr ×5, surfels ×0.6); the hand-over render itself
 rose 21.9 -> 24.5 dB.  The hand-over still loses ~5 dB against stage A's own 2DGS render (30.0
 dB after 3500 iterations), which stage C has to win back: see benchmarks/results/train_lego_cpu.json.
+Starting stage B from stage A's splats (``init_b``) raised the hand-over render to 25.5 dB and the
+final one (C 5000) from 29.75 to 30.52 dB; a longer stage C (8000) then gave 31.17 dB.
 
 Coverage threshold: GES uses 4 px (synthetic) / 16 px (real) at its training resolution; we
 scale it by the image area relative to 800x800 (so at 200x200 only surfels that are never the
