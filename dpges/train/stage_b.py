@@ -136,13 +136,12 @@ class StageB:
             raise ValueError(f"stage B: unknown colour model {self.colour!r} (expected 'sb' or 'sh')")
         self.max_sh = 0 if self.colour == "sb" else int(cfg.sh_degree)
         self.sched = mcmc_schedule(self.total)
-        self._points = points
-        t = self._initial_tensors()
+        t = self._initial_tensors(points)
         self.store = ParamStore(t, self._lrs(t))
 
     # -- set-up ----------------------------------------------------------------------------
-    def _initial_tensors(self) -> dict[str, torch.Tensor]:
-        pts, cols = self._points if self._points is not None else (self.data.points, self.data.colors)
+    def _initial_tensors(self, points: tuple[np.ndarray, np.ndarray] | None) -> dict[str, torch.Tensor]:
+        pts, cols = points if points is not None else (self.data.points, self.data.colors)
         pts = np.asarray(pts, dtype=np.float32).reshape(-1, 3)
         cols = np.asarray(cols, dtype=np.float32).reshape(-1, 3)
         if pts.shape[0] == 0:

@@ -113,11 +113,16 @@ class StageC:
 
     def _lrs(self, t: dict) -> dict[str, float]:
         ext, k = self.extent, self.lr_scale
-        lrs = {"s.means": 1.6e-6 * ext, "g.means": 1.6e-5 * ext * k,
+        lrs = {"s.means": 1.6e-6 * ext, "g.means": self._g_means_lr(0),
                "s.quats": 1e-3, "g.quats": 1e-3, "s.log_scales": 5e-3, "g.log_scales": 5e-3,
                "g.opacity_raw": 2.5e-4 * k, "s.sh_dc": 2.5e-3, "g.sh_dc": 2.5e-3,
                "s.sh_rest": 1.25e-4, "g.sh_rest": 1.25e-4, "s.sb": 2.5e-3, "g.sb": 2.5e-3}
         return {k: v for k, v in lrs.items() if k in t}
+
+    def _g_means_lr(self, j: int) -> float:
+        """Gaussian position lr at iteration j: 1.6e-5 -> 1.6e-6 (x extent x lr_scale), exponential."""
+        k = self.extent * self.lr_scale
+        return exp_lr(j, 1.6e-5 * k, 1.6e-6 * k, self.total)
 
     def _reset_stats(self) -> None:
         ns, ng = self.store["s.means"].shape[0], self.store["g.means"].shape[0]
@@ -154,8 +159,7 @@ class StageC:
     def step(self) -> dict:
         cfg, store = self.cfg, self.store
         j = self.iteration
-        k = self.lr_scale
-        store.set_lr("g.means", exp_lr(j, 1.6e-5 * self.extent * k, 1.6e-6 * self.extent * k, self.total))
+        store.set_lr("g.means", self._g_means_lr(j))
         view = self.data.train[self.sampler.next()]
         gt = self.data.image(view).to(self.device)
         track = bool(self.cfg.contrib_prune) and j < self.contrib_until
