@@ -8,34 +8,16 @@ autograd (including the view-direction -> position term when ``dirs`` comes from
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from ._build import resolve_backend
 from ._colour_cpp import EXT, colour_cpp
+from .constants import SB_BETA, SH_C0, SH_C1, SH_C2, SH_C3  # the one source of these constants
 from .validate import KernelInputError, check_count, check_same, check_tensor
 
 __all__ = ["view_dirs", "eval_sh", "sh_colour", "sb_colour", "SH_C0", "rgb_to_sh", "sh_to_rgb"]
-
-# Real SH basis constants as used by 3DGS / GES / DBS (facts, not code).
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (
-    -0.5900435899266435,
-    2.890611442640554,
-    -0.4570457994644658,
-    0.3731763325901154,
-    -0.4570457994644658,
-    1.445305721320277,
-    -0.5900435899266435,
-)
-
-#: softplus sharpness of the spherical-beta lobe colour (DBS): raw 0 -> ln2/beta = 0.1.
-SB_BETA = 10.0 * math.log(2.0)
 
 
 def rgb_to_sh(rgb: Tensor) -> Tensor:

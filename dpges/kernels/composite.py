@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from torch import Tensor
 
+from .constants import CUTOFF, FRUSTUM_CLAMP, MIP_FILTER, NEAR, NUM_LAYERS, RIM_WEIGHT
 from .colour import sb_colour, sh_colour, view_dirs
 from .peel import PeelOutput, surfel_peel
 from .projection import (
@@ -81,19 +82,19 @@ class GaussianParams:
 class RenderOptions:
     """Switches of the DP-GES renderer (defaults: the paper's model)."""
 
-    num_layers: int = 3
+    num_layers: int = NUM_LAYERS
     """Number of peeled surfel layers K (1..4)."""
-    w: float = 30.0
+    w: float = RIM_WEIGHT
     """Surfel opacity modulation: A = min(1, w G)."""
-    near: float = 0.2
+    near: float = NEAR
     """Near plane (view z) for surfels and Gaussians."""
-    surfel_cutoff: float = 3.4
+    surfel_cutoff: float = CUTOFF
     """Local radius of the surfel screen box."""
-    gaussian_cutoff: float = 3.4
+    gaussian_cutoff: float = CUTOFF
     """Gaussian screen radius in standard deviations."""
-    mip: float | None = 0.1
+    mip: float | None = MIP_FILTER
     """2D filter variance of the Gaussian footprint; None disables it."""
-    clamp: float = 1.3
+    clamp: float = FRUSTUM_CLAMP
     """Frustum clamp factor of the EWA Jacobian."""
     sh_degree: int | None = None
     """Active SH degree (None: the full degree stored in ``sh``)."""

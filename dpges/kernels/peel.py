@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from ._build import resolve_backend
+from .constants import MIN_ALPHA, NEAR, NUM_LAYERS, RIM_WEIGHT
 from .validate import (
     KernelInputError,
     check_count,
@@ -42,8 +43,8 @@ from .validate import (
 
 __all__ = ["PeelOutput", "surfel_peel", "surfel_peel_reference", "ray_splat", "box_pixel_pairs", "MIN_G"]
 
-#: Support / alpha threshold 1/255 (GES, 2DGS, 3DGS; spec §2.1, §12-A1).
-MIN_G = 1.0 / 255.0
+#: Support / alpha threshold 1/255 (GES, 2DGS, 3DGS; docs/METHOD.md).
+MIN_G = MIN_ALPHA
 
 #: Compiled extension shared by the peel and the splat.
 EXT = ("dpges_peel_splat", ["peel_splat.cpp"])
@@ -189,9 +190,9 @@ def surfel_peel(
     height: int,
     *,
     background: Tensor,
-    num_layers: int = 3,
-    w: float = 30.0,
-    near: float = 0.2,
+    num_layers: int = NUM_LAYERS,
+    w: float = RIM_WEIGHT,
+    near: float = NEAR,
     normals: Tensor | None = None,
     return_maps: bool = False,
     backend: str = "auto",
@@ -233,9 +234,9 @@ def surfel_peel_reference(
     height: int,
     *,
     background: Tensor,
-    num_layers: int = 3,
-    w: float = 30.0,
-    near: float = 0.2,
+    num_layers: int = NUM_LAYERS,
+    w: float = RIM_WEIGHT,
+    near: float = NEAR,
     normals: Tensor | None = None,
     return_maps: bool = False,
 ) -> PeelOutput:

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._build import resolve_backend
+from .constants import CUTOFF, FRUSTUM_CLAMP, MIP_FILTER, NEAR
 from ._projection_cpp import EXT, project_gaussians_cpp, project_surfels_cpp
 from .validate import check_camera, check_count, check_positive, check_same, check_tensor
 
@@ -106,8 +107,8 @@ def project_surfels(
     K: Tensor,
     width: int,
     height: int,
-    near: float = 0.2,
-    cutoff: float = 3.4,
+    near: float = NEAR,
+    cutoff: float = CUTOFF,
     backend: str = "auto",
 ) -> SurfelProjection:
     """Project surfels (2D discs) into a camera (spec §2.1).
@@ -242,10 +243,10 @@ def project_gaussians(
     K: Tensor,
     width: int,
     height: int,
-    near: float = 0.2,
-    mip: float | None = 0.1,
-    cutoff: float = 3.4,
-    clamp: float = 1.3,
+    near: float = NEAR,
+    mip: float | None = MIP_FILTER,
+    cutoff: float = CUTOFF,
+    clamp: float = FRUSTUM_CLAMP,
     backend: str = "auto",
 ) -> GaussianProjection:
     """EWA projection of 3D Gaussians with the GES/Mip-Splatting 2D filter (spec §2.2).

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Optional
 
 import torch
 import torch.nn.functional as F
@@ -45,12 +45,16 @@ __all__ = [
 
 from dpges.kernels.colour import SH_C0, rgb_to_sh, sh_to_rgb  # noqa: E402  (one copy of the SH constants)
 from dpges.kernels.projection import quat_to_rotmat as _kernel_quat_to_rotmat  # noqa: E402
+from dpges.kernels.composite import GaussianParams, SurfelParams  # noqa: E402
 
 MAX_SH_DEGREE = 3
 """Highest SH degree the GES file layout (45 ``f_rest`` values) can hold."""
 
 SB_PARAMS_PER_LOBE = 6
 """Raw parameters per spherical-beta lobe: r, g, b, theta, phi, beta~."""
+
+if TYPE_CHECKING:  # the settings module imports SceneError from here
+    from .settings import RenderSettings
 
 OPACITY_ACTIVATIONS = ("sigmoid", "linear")
 
@@ -350,6 +354,12 @@ class GaussianSet(_PrimitiveSet):
             f"gaussians.opacity_activation: {self.opacity_activation!r} is not one of {OPACITY_ACTIVATIONS}"
         )
 
+    def activated(self) -> GaussianParams:
+        """The activated tensors every renderer takes (autograd flows back to the raw ones):
+        means, raw quats (the kernels normalise), scales exp(log_scales), ``opacities()``, sh, sb."""
+        return GaussianParams(means=self.means, quats=self.quats, scales=self.scales(), opacities=self.opacities(),
+                              sh=self.sh, sb=self.sb)
+
     def switch_to_linear_opacity(self) -> "GaussianSet":
         """Switch to the joint-stage linear activation in place (spec §2.2, GES ``change_opac_act_linear``).
 
@@ -462,6 +472,12 @@ class SurfelSet(_PrimitiveSet):
         if self.eps is None and isinstance(self.means, Tensor) and self.means.ndim >= 1:
             self.eps = torch.zeros(self.means.shape[0], dtype=self.means.dtype, device=self.means.device)
 
+    def activated(self) -> SurfelParams:
+        """The activated tensors every renderer takes (autograd flows back to the raw ones):
+        means, raw quats, scales exp(log_scales), sh, sb, eps."""
+        return SurfelParams(means=self.means, quats=self.quats, scales=self.scales(), sh=self.sh, eps=self.eps,
+                            sb=self.sb)
+
     def normals(self) -> Tensor:
         """(N, 3) unit normals n = R[:, 2] (not flipped towards any camera)."""
         return self.rotmats()[..., :, 2]
@@ -536,6 +552,9 @@ class Model:
     """The 3D Gaussians."""
     surfels: SurfelSet = field(default_factory=SurfelSet.empty)
     """The surfels."""
+    settings: Optional["RenderSettings"] = None
+    """How the model renders (layers, w, near, background, ...; :mod:`dpges.scene.settings`);
+    None = not recorded (a file from an older dpges: the run's config.json or the defaults)."""
 
     @property
     def num_gaussians(self) -> int:
@@ -571,10 +590,10 @@ class Model:
         return self
 
     def to(self, *args, **kwargs) -> "Model":
-        return Model(self.gaussians.to(*args, **kwargs), self.surfels.to(*args, **kwargs))
+        return Model(self.gaussians.to(*args, **kwargs), self.surfels.to(*args, **kwargs), self.settings)
 
     def detach(self) -> "Model":
-        return Model(self.gaussians.detach(), self.surfels.detach())
+        return Model(self.gaussians.detach(), self.surfels.detach(), self.settings)
 
     def clone(self) -> "Model":
-        return Model(self.gaussians.clone(), self.surfels.clone())
+        return Model(self.gaussians.clone(), self.surfels.clone(), self.settings)

@@ -22,7 +22,11 @@ kind                   (added, uchar, optional) 0 = Gaussian, 1 = surfel
 =====================  ===========================================================================
 
 ``comment dpges ...`` header lines record the dpges version and, per set, the row count,
-the true SH degree and lobe count, so the zero padding is trimmed on load. GES's viewer
+the true SH degree and lobe count, so the zero padding is trimmed on load, and the model's
+render settings (``comment dpges render ...``: layers, w, near, cutoff, mip filter, frustum
+clamp, background; :mod:`dpges.scene.settings`), so the file renders as trained on its own.
+A file with surfels and no ``dpges`` comment at all (GES's own output) loads with GES's
+settings (one layer, w = 255). GES's viewer
 skips comment lines and ignores unknown properties, so dpges files open there unchanged.
 
 Precision: surfel eps is stored as float32(1000 + eps), so it comes back rounded to the
@@ -44,6 +48,7 @@ import plyfile
 from dpges.atomic import atomic_open
 import torch
 
+from .settings import COMMENT_PREFIX, RenderSettings
 from .params import (
     MAX_SH_DEGREE,
     SB_PARAMS_PER_LOBE,
@@ -199,6 +204,8 @@ def save_ply(path: str | os.PathLike, model: Model, *, gaussian_kind_flag: bool 
         f"dpges gaussians {len(g)} sh_degree {g.sh_degree} sb_lobes {g.sb_lobes} opacity linear",
         f"dpges surfels {len(s)} sh_degree {s.sh_degree} sb_lobes {s.sb_lobes} scale_2 ges_pad_0.1",
     ]
+    if model.settings is not None:
+        comments.append(model.settings.validate(str(path)).to_comment())
     ply = plyfile.PlyData([plyfile.PlyElement.describe(rows, "vertex")], text=False, byte_order="<",
                           comments=comments)
     with atomic_open(path) as f:
@@ -300,6 +307,14 @@ def _read_set(data, rows, *, n_rest_file: int, k_file: int, sh_degree: int, sb_l
     return {k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)) for k, v in out.items()}
 
 
+def load_ply_skipping_nonfinite(path: str | os.PathLike, *, opacity: str = "auto") -> tuple[Model, int]:
+    """:func:`load_ply` for viewers: rows holding a NaN or inf are dropped instead of refused.
+
+    Returns (model, number of rows dropped); every other problem raises as in :func:`load_ply`.
+    """
+    return _load_ply(path, opacity=opacity, skip_nonfinite=True)
+
+
 def load_ply(path: str | os.PathLike, *, opacity: str = "auto") -> Model:
     """Read a dpges, GES or plain 3DGS ``.ply`` into a :class:`Model` (float32, CPU).
 
@@ -323,6 +338,10 @@ def load_ply(path: str | os.PathLike, *, opacity: str = "auto") -> Model:
     corrupt or truncated data, a missing ``vertex`` element or property, inconsistent
     numbering, NaN/inf values, or header comments that contradict the data.
     """
+    return _load_ply(path, opacity=opacity, skip_nonfinite=False)[0]
+
+
+def _load_ply(path, *, opacity: str, skip_nonfinite: bool) -> tuple[Model, int]:
     path = Path(path)
     if opacity not in ("auto", "linear", "sigmoid"):
         raise SceneError(f"load_ply: opacity must be 'auto', 'linear' or 'sigmoid', not {opacity!r}")
@@ -368,6 +387,12 @@ def load_ply(path: str | os.PathLike, *, opacity: str = "auto") -> Model:
 
     # Which rows are surfels.
     opac = np.asarray(data["opacity"], dtype=np.float32)
+    finite_rows = np.ones(len(opac), dtype=bool)
+    if skip_nonfinite:
+        for nm in names:
+            if nm != "kind":
+                finite_rows &= np.isfinite(np.asarray(data[nm], dtype=np.float32))
+        opac = np.where(finite_rows, opac, 0.0).astype(np.float32)
     if not np.isfinite(opac).all():
         row = int(np.nonzero(~np.isfinite(opac))[0][0])
         raise SceneError(f"{path}: non-finite value ({opac[row]}) in property 'opacity' of row {row}")
@@ -383,9 +408,13 @@ def load_ply(path: str | os.PathLike, *, opacity: str = "auto") -> Model:
         is_surfel = opac >= SURFEL_OPACITY_OFFSET
     is_gauss = ~is_surfel
     n_g, n_s = int(is_gauss.sum()), int(is_surfel.sum())
+    n_skipped = int((~finite_rows).sum())
 
     if info is not None:
-        if (info["gaussians"][0], info["surfels"][0]) != (n_g, n_s):
+        counts, want = (n_g, n_s), (info["gaussians"][0], info["surfels"][0])
+        if n_skipped:  # a NaN opacity hides a row's set: only the total can be checked
+            counts, want = sum(counts), sum(want)
+        if counts != want:
             raise SceneError(f"{path}: header comments say {info['gaussians'][0]} Gaussians and "
                              f"{info['surfels'][0]} surfels, the data has {n_g} and {n_s}")
         for what, (_, deg, lobes) in info.items():
@@ -400,6 +429,10 @@ def load_ply(path: str | os.PathLike, *, opacity: str = "auto") -> Model:
     else:
         g_deg = s_deg = file_degree
         g_lobes = s_lobes = k_file
+    if n_skipped:
+        is_gauss &= finite_rows
+        is_surfel &= finite_rows
+        n_g, n_s = int(is_gauss.sum()), int(is_surfel.sum())
 
     if opacity == "auto":
         three_dgs_like = all(nm in names for nm in ("nx", "ny", "nz")) and n_s == 0
@@ -423,12 +456,20 @@ def load_ply(path: str | os.PathLike, *, opacity: str = "auto") -> Model:
         raise SceneError(f"{path}: surfel row {row} (kind 1) has opacity {float(opac[is_surfel][row])} "
                          "< 1000, so its depth margin would be negative")
 
+    render_lines = [c for c in ply.comments if c.startswith(COMMENT_PREFIX + " ") or c == COMMENT_PREFIX]
+    if render_lines:
+        settings = RenderSettings.from_comment(render_lines[-1], str(path))
+    elif info is None and n_s:
+        settings = RenderSettings.ges()  # GES's own file: its renderer's one opaque layer
+    else:
+        settings = None
     model = Model(
         gaussians=GaussianSet.from_tensors(gd, opacity_activation=mode),
         surfels=SurfelSet.from_tensors(sd, eps=eps),
+        settings=settings,
     )
     try:
         model.validate()
     except SceneError as e:
         raise SceneError(f"{path}: {e}") from None
-    return model
+    return model, n_skipped

@@ -41,6 +41,7 @@ import torch
 from dpges.kernels.composite import GaussianParams, RenderOptions, SurfelParams, render_dpges
 from dpges.scene.margin import compute_margin
 from dpges.scene.params import GaussianSet, Model, SurfelSet
+from dpges.scene.settings import RenderSettings
 
 from .common import ViewSampler, exp_lr, psnr_of
 from .config import TrainConfig
@@ -130,19 +131,13 @@ class StageC:
         self.score_max = torch.zeros(ng)
 
     # -- parameters for the renderer -------------------------------------------------------
-    def _sh(self, p: str) -> torch.Tensor:
-        s = self.store
-        return torch.cat([s[f"{p}.sh_dc"], s[f"{p}.sh_rest"]], 1) if f"{p}.sh_rest" in s.tensors else s[f"{p}.sh_dc"]
-
     def surfel_params(self) -> SurfelParams:
-        s = self.store
-        return SurfelParams(means=s["s.means"], quats=s["s.quats"], scales=torch.exp(s["s.log_scales"]),
-                            sh=self._sh("s"), eps=s["s.eps"], sb=s.tensors.get("s.sb"))
+        """The store's surfel leaves through the one activation (``SurfelSet.activated``)."""
+        s = self.store.prefix("s")
+        return SurfelSet.from_tensors({k: v for k, v in s.items() if k != "eps"}, eps=s["eps"]).activated()
 
     def gaussian_params(self) -> GaussianParams:
-        s = self.store
-        return GaussianParams(means=s["g.means"], quats=s["g.quats"], scales=torch.exp(s["g.log_scales"]),
-                              opacities=s["g.opacity_raw"].clamp_min(0), sh=self._sh("g"), sb=s.tensors.get("g.sb"))
+        return GaussianSet.from_tensors(self.store.prefix("g"), opacity_activation="linear").activated()
 
     def options(self, *, return_score: bool = False) -> RenderOptions:
         c = self.cfg
@@ -273,4 +268,9 @@ class StageC:
         g = {k: v.detach().cpu() for k, v in self.store.prefix("g").items()}
         surfels = SurfelSet.from_tensors({k: v for k, v in s.items() if k != "eps"}, eps=s["eps"])
         gaussians = GaussianSet.from_tensors(g, opacity_activation="linear")
-        return Model(gaussians=gaussians, surfels=surfels)
+        return Model(gaussians=gaussians, surfels=surfels, settings=self.render_settings())
+
+    def render_settings(self) -> RenderSettings:
+        """What model.ply records so that it renders as trained without its run folder."""
+        return RenderSettings(num_layers=self.cfg.num_layers, rim_weight=self.cfg.rim_weight,
+                              background=tuple(float(c) for c in self.background.cpu()))
