@@ -12,7 +12,8 @@ after the field (the PEP 257 "attribute docstring" form)::
         \"\"\"Image width in pixels.\"\"\"                   # -> the help of --width
 
 Fields without a default become positional arguments; the others become ``--kebab-case``
-options (the snake_case spelling is accepted too).  ``bool`` fields get ``--x/--no-x``;
+options (the snake_case spelling is accepted too), except those declared
+``field(default=..., metadata={"positional": True})``: optional positionals (``nargs="?"``).  ``bool`` fields get ``--x/--no-x``;
 ``Literal[...]`` fields get choices; ``Optional[T]`` accepts the word ``none``;
 ``tuple[float, ...]`` fields take several values.
 """
@@ -108,6 +109,10 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
                 kw["help"] = f"{help_text} (default: {_fmt(default)})"
             elif tp is bool:
                 kw["help"] = f"{help_text} (default: {'on' if default else 'off'})"
+            if f.metadata.get("positional"):
+                kw.pop("action", None)
+                parser.add_argument(f.name, metavar=f.name.upper(), nargs="?", **kw)
+                continue
             names = [f"--{f.name.replace('_', '-')}"]
             if "_" in f.name and tp is not bool:
                 names.append(f"--{f.name}")

@@ -36,7 +36,7 @@ def test_top_level_help_lists_commands():
 
 
 def test_pending_command_says_it_is_pending(capsys):
-    assert main(["view", "some/model.ply"]) == 2
+    assert main(["serve", "some/model.ply"]) == 2
     assert "not implemented yet" in capsys.readouterr().err
 
 

@@ -25,9 +25,9 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "train": ("dpges.train.pipeline", "TrainConfig", "run_train", "train a DP-GES model (stages A, B, C)"),
     "eval": ("dpges.eval.evaluate", "EvalConfig", "run_eval", "evaluate a trained model on its test views"),
     "render": ("dpges.render.offline", "RenderConfig", "run_render", "render a model to images or a video"),
-    "view": ("dpges.cli.pending", "ViewConfig", "run_pending", "open the real-time OpenGL viewer"),
+    "view": ("dpges.render.view", "ViewConfig", "run_view", "open the real-time OpenGL viewer on a model"),
     "serve": ("dpges.cli.pending", "ServeConfig", "run_pending", "serve the WebGL2 viewer for a model"),
-    "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (kernels, train-lego)"),
+    "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (fps, kernels, train-lego)"),
     "fetch-weights": ("dpges.eval.lpips_weights", "FetchWeightsConfig", "run_fetch_weights",
                       "fetch LPIPS backbone weights (AlexNet, VGG16) into the cache"),
 }

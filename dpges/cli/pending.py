@@ -12,15 +12,6 @@ from pathlib import Path
 
 
 @dataclass
-class ViewConfig:
-    """Open the real-time OpenGL viewer on a model."""
-
-    model: Path
-    """model.ply or a training output folder."""
-    _issue: int = 0
-
-
-@dataclass
 class ServeConfig:
     """Serve the WebGL2 viewer for a model on localhost."""
 

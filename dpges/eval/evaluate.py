@@ -34,21 +34,32 @@ class EvalConfig:
     """Write renders/, gt/ and error/ PNGs."""
     max_views: int = 0
     """Evaluate only the first N test views (0: all)."""
+    renderer: Literal["dpges", "gl"] = "dpges"
+    """dpges: the differentiable renderer (float images, clamped); gl: the real-time OpenGL
+    renderer, scored on its 8-bit images as GES's gl_eval does."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
-    """Rasterizer implementation."""
+    """Rasterizer implementation of the dpges renderer."""
+
+    def validate(self) -> None:
+        if self.max_views < 0:
+            raise ValueError(f"--max-views must be >= 0 (0: all test views), got {self.max_views}")
 
 
 def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     from dpges.data.dataset import load_dataset
-    from dpges.render.offline import find_model, model_params, options_from_config, render_view, save_png
-    from dpges.scene.ply import load_ply
+    import torch
+
     from dpges.atomic import atomic_write_json
+    from dpges.render.model import open_model
+    from dpges.render.offline import frame_renderer, save_png
 
     from .metrics import compute_metrics
 
-    ply, run_cfg = find_model(cfg.run_dir)
+    cfg.validate()
+    opened = open_model(cfg.run_dir)
+    ply, run_cfg, model = opened.path, opened.run_config, opened.model
     data_path = cfg.data or run_cfg.get("data")
     if data_path is None:
         raise FileNotFoundError(f"no dataset known for {cfg.run_dir}: pass --data DATASET_FOLDER")
@@ -57,17 +68,17 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     views = data.test[: cfg.max_views] if cfg.max_views > 0 else data.test
     if not views:
         raise ValueError(f"{data_path} has no test views to evaluate")
-    model = load_ply(ply)
-    params = model_params(model, "cpu")
-    opts = options_from_config(run_cfg, cfg.backend)
+    draw = frame_renderer(opened, cfg.renderer, cfg.backend)
+    bg = data.background
     out_dir = (Path(cfg.run_dir) if Path(cfg.run_dir).is_dir() else ply.parent) / "eval"
     nets = ("vgg", "alex") if cfg.lpips else ()
     per_view = []
     t_render = 0.0
     for view in tqdm(views, desc="eval", unit="view", file=sys.stderr, disable=not progress):
         t0 = time.perf_counter()
-        # clamp as the 8-bit protocol does (renders may overshoot [0, 1] slightly)
-        img = render_view(params, view.camera, opts, background=data.background).color.clamp(0.0, 1.0)
+        img = draw(view.camera, bg).clamp(0.0, 1.0)  # as the 8-bit protocol clamps
+        if cfg.renderer == "gl":  # GES's gl_eval scores the 8-bit PNGs its OpenGL renderer wrote
+            img = torch.floor(img * 255.0 + 0.5) / 255.0  # = the PNG (render.offline.to_uint8)
         t_render += time.perf_counter() - t0
         gt = data.image(view)
         m = compute_metrics(img, gt, lpips_nets=nets)
@@ -100,13 +111,25 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
         "train_seconds": {k: v.get("seconds") for k, v in stages.items()},
         "render_seconds_per_view": t_render / len(per_view),
         "image_size": [views[0].camera.width, views[0].camera.height],
-        "renderer": f"dpges.kernels (backend={cfg.backend}), num_layers={opts.num_layers}, w={opts.w}",
+        "renderer": _renderer_label(cfg, opened, draw),
+        "render_settings": {"num_layers": opened.settings.num_layers, "rim_weight": opened.settings.rim_weight,
+                            "source": opened.settings_source},
         "per_view": per_view,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "metrics.json", _json_safe(result))
     result["path"] = str(out_dir / "metrics.json")
     return result
+
+
+def _renderer_label(cfg: EvalConfig, opened, draw) -> str:
+    s = opened.settings
+    if cfg.renderer == "gl":
+        info = getattr(draw, "gl_info", None) or {}
+        return (f"gl (OpenGL: {info.get('renderer', '?')}, {info.get('version', '?')}), 8-bit images, "
+                f"num_layers={s.num_layers}, w={s.rim_weight:g}")
+    return (f"dpges.kernels (backend={cfg.backend}), float images clamped to [0, 1], "
+            f"num_layers={s.num_layers}, w={s.rim_weight:g}")
 
 
 def _json_safe(obj):

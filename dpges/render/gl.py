@@ -347,6 +347,15 @@ class GLRenderer:
         raw = np.frombuffer(tg.out.read(), dtype=np.float32).reshape(tg.size[1], tg.size[0], 4)
         return raw[..., :3].copy()
 
+    def read_layer(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Peeled layer ``k`` (0-based) of the last frame: colour (H, W, 4) = (c.rgb, A) and key
+        (H, W, 4) = (depth key q, surfel id + 1 (0 = empty), view depth z, eps)."""
+        tg = self._targets
+        h, w = tg.size[1], tg.size[0]
+        col = np.frombuffer(tg.col[k].read(), dtype=np.float16).reshape(h, w, 4).astype(np.float32)
+        key = np.frombuffer(tg.key[k].read(), dtype=np.float32).reshape(h, w, 4).copy()
+        return col, key
+
     def render(self, camera, **kw) -> np.ndarray:
         """:meth:`draw` then :meth:`read`: (H, W, 3) float32, not clamped."""
         self.draw(camera, **kw)

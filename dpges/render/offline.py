@@ -7,7 +7,6 @@ renderer is compared against and what ``dpges eval`` measures.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -19,36 +18,18 @@ import torch
 
 from dpges.kernels.composite import GaussianParams, RenderOptions, SurfelParams, render_dpges
 from dpges.scene.params import Model
+from dpges.scene.settings import RenderSettings
 
 
-def find_model(path: Path) -> tuple[Path, dict]:
-    """``path`` is a model.ply or a run folder; returns (model.ply path, run config dict or {})."""
-    path = Path(path)
-    if path.is_dir():
-        ply = path / "model.ply"
-        cfg_path = path / "config.json"
-        if not ply.exists():
-            raise FileNotFoundError(f"{path} has no model.ply; has the training run finished? "
-                                    f"(continue it with `dpges train DATA {path} --resume`)")
-    else:
-        ply = path
-        cfg_path = path.parent / "config.json"
-        if not ply.exists():
-            raise FileNotFoundError(f"{ply} does not exist")
-    cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
-    return ply, cfg
-
-
-def options_from_config(cfg: dict, backend: str = "auto") -> RenderOptions:
-    """Renderer switches a run was trained with (defaults: the paper's model)."""
-    return RenderOptions(num_layers=int(cfg.get("num_layers") or 3), w=float(cfg.get("rim_weight") or 30.0),
-                         backend=backend)
+def options_from_settings(settings: RenderSettings, backend: str = "auto") -> RenderOptions:
+    """The differentiable renderer's switches for a model's render settings."""
+    return RenderOptions(num_layers=settings.num_layers, w=settings.rim_weight, near=settings.near,
+                         surfel_cutoff=settings.cutoff, gaussian_cutoff=settings.cutoff, mip=settings.mip,
+                         clamp=settings.clamp, backend=backend)
 
 
 def model_params(model: Model, device) -> tuple[SurfelParams, GaussianParams]:
-    s, g = model.surfels.to(device), model.gaussians.to(device)
-    return (SurfelParams(means=s.means, quats=s.quats, scales=s.scales(), sh=s.sh, eps=s.eps, sb=s.sb),
-            GaussianParams(means=g.means, quats=g.quats, scales=g.scales(), opacities=g.opacities(), sh=g.sh, sb=g.sb))
+    return model.surfels.to(device).activated(), model.gaussians.to(device).activated()
 
 
 @torch.no_grad()
@@ -112,48 +93,136 @@ def save_png(path: Path, img: torch.Tensor | np.ndarray) -> None:
     atomic_write_bytes(Path(path), buf.getvalue())
 
 
+def model_orbit(centre: np.ndarray, radius: float, n: int, width: int, height: int, fov_deg: float = 50.0,
+                background=(0.0, 0.0, 0.0)) -> list:
+    """``n`` cameras on a circle around a bounding sphere (for a model opened without its dataset):
+    30 degrees above the sphere's equator (world +z up, GES/NeRF-Synthetic convention), at the
+    distance where the sphere fills the vertical field of view."""
+    from dpges.data.camera import Camera
+
+    f = 0.5 * height / math.tan(math.radians(fov_deg) / 2)
+    dist = max(radius, 1e-3) / math.sin(math.radians(fov_deg) / 2) * 1.1
+    up = np.array([0.0, 0.0, 1.0])
+    out = []
+    for i in range(n):
+        a = 2 * math.pi * i / n
+        e = math.radians(30.0)
+        eye = centre + dist * np.array([math.cos(a) * math.cos(e), math.sin(a) * math.cos(e), math.sin(e)])
+        out.append(Camera.look_at(eye, centre, up, f, f, width / 2, height / 2, width, height,
+                                  background=tuple(background), image_name=f"orbit_{i:04d}"))
+    return out
+
+
+def model_bounds(model: Model) -> tuple[np.ndarray, float]:
+    """Centre and radius of the primitives' centres (robust: the 1st-99th percentile box)."""
+    pts = [p.means.detach().cpu().numpy() for p in (model.surfels, model.gaussians) if len(p)]
+    pts = np.concatenate(pts, 0)
+    lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
+    return 0.5 * (lo + hi), float(np.linalg.norm(hi - lo) / 2)
+
+
+OUTPUT_KINDS = {".gif": "GIF", ".mp4": "MP4", "": "PNG folder"}
+
+
 @dataclass
 class RenderConfig:
     """Render a trained model (a run folder or a model.ply) from the dataset's test or train
-    cameras, or along an orbit around them, to PNG frames, a GIF or an MP4."""
+    cameras, or along an orbit around them, to PNG frames, a GIF or an MP4.  --renderer gl
+    uses the real-time OpenGL renderer (headless EGL), dpges the differentiable one."""
 
     model: Path
     """model.ply or a training run folder."""
     out: Path
-    """Output: a folder for PNG frames, or a .gif / .mp4 file."""
+    """Output: a folder for PNG frames (no extension), or a .gif / .mp4 file."""
     cameras: Literal["orbit", "test", "train"] = "orbit"
     """Which cameras: an orbit around the scene, or the dataset's test/train views."""
     data: Optional[Path] = None
-    """Dataset folder for the cameras (default: the one the run was trained on)."""
+    """Dataset folder for the cameras (default: the one the run was trained on; an orbit around
+    the model when there is none)."""
     frames: int = 60
     """Number of orbit frames."""
     fps: int = 20
     """Frame rate of GIF/MP4 output."""
+    renderer: Literal["dpges", "gl"] = "dpges"
+    """dpges: the differentiable training renderer (C++ on CPU); gl: the real-time OpenGL renderer."""
+    width: int = 800
+    """Image width of an orbit made without a dataset."""
+    height: int = 600
+    """Image height of an orbit made without a dataset."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
-    """Rasterizer implementation."""
+    """Rasterizer implementation of the dpges renderer."""
+
+    def validate(self) -> None:
+        for name, lo in (("frames", 1), ("fps", 1), ("width", 1), ("height", 1)):
+            v = getattr(self, name)
+            if v < lo:
+                raise ValueError(f"--{name} must be >= {lo}, got {v}")
+        suffix = Path(self.out).suffix.lower()
+        if suffix not in OUTPUT_KINDS:
+            raise ValueError(f"{self.out}: unsupported output type {suffix!r}; write a .gif, an .mp4, or a folder "
+                             "of PNGs (a path without extension)")
+        if Path(self.out).exists() and suffix == "" and not Path(self.out).is_dir():
+            raise ValueError(f"{self.out} is a file; PNG frames go into a folder: choose another path")
+        if suffix == ".mp4":
+            try:
+                import imageio_ffmpeg  # noqa: F401
+            except ImportError:
+                raise ValueError(f"{self.out}: MP4 output needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+                                 "or write a .gif") from None
+
+
+def render_cameras(cfg: RenderConfig, opened) -> tuple[list, tuple]:
+    """The cameras of ``dpges render`` and the background to render over."""
+    from dpges.data.dataset import load_dataset
+
+    run_cfg = opened.run_config
+    data_path = cfg.data or run_cfg.get("data")
+    bg = opened.settings.background
+    if data_path is None or (cfg.data is None and not Path(data_path).exists() and cfg.cameras == "orbit"):
+        if cfg.cameras != "orbit":
+            raise FileNotFoundError(f"--cameras {cfg.cameras} needs the dataset: pass --data DATASET_FOLDER")
+        centre, radius = model_bounds(opened.model)
+        bg = bg or (0.0, 0.0, 0.0)
+        return model_orbit(centre, radius, cfg.frames, cfg.width, cfg.height, background=bg), bg
+    data = load_dataset(data_path, downscale=int(run_cfg.get("downscale") or 1),
+                        background=run_cfg.get("background"), num_random_points=0)
+    views = data.test if cfg.cameras == "test" else data.train
+    if not views:
+        raise ValueError(f"{data_path} has no {cfg.cameras} views")
+    cams = [v.camera for v in views] if cfg.cameras != "orbit" else orbit_cameras([v.camera for v in data.train],
+                                                                                    cfg.frames)
+    return cams, tuple(data.background) if bg is None else bg
+
+
+def frame_renderer(opened, renderer: str, backend: str = "auto"):
+    """camera, background -> (H, W, 3) float32 torch image (not clamped), with the chosen renderer."""
+    if renderer == "gl":
+        from .gl import GLRenderer
+
+        from .gl import gl_info
+
+        gl = GLRenderer(opened.model, opened.settings)
+
+        def draw(cam, bg):
+            return torch.from_numpy(gl.render(cam, background=bg))
+
+        draw.gl_info = gl_info(gl.ctx)
+        return draw
+    params = model_params(opened.model, "cpu")
+    opts = options_from_settings(opened.settings, backend)
+    return lambda cam, bg: render_view(params, cam, opts, background=bg).color
 
 
 def run_render(cfg: RenderConfig) -> int:
     from tqdm import tqdm
 
-    from dpges.data.dataset import load_dataset
-    from dpges.scene.ply import load_ply
+    from .model import open_model
 
-    ply, run_cfg = find_model(cfg.model)
-    data_path = cfg.data or run_cfg.get("data")
-    if data_path is None:
-        raise FileNotFoundError("no dataset known for these cameras: pass --data DATASET_FOLDER")
-    data = load_dataset(data_path, downscale=int(run_cfg.get("downscale") or 1),
-                        background=run_cfg.get("background"), num_random_points=0)
-    views = data.test if cfg.cameras == "test" else data.train
-    cams = [v.camera for v in views] if cfg.cameras != "orbit" else orbit_cameras([v.camera for v in data.train],
-                                                                                    cfg.frames)
-    model = load_ply(ply)
-    params = model_params(model, "cpu")
-    opts = options_from_config(run_cfg, cfg.backend)
-    frames = []
-    for cam in tqdm(cams, desc="render", unit="frame", file=sys.stderr):
-        frames.append(to_uint8(render_view(params, cam, opts, background=data.background).color))
+    cfg.validate()
+    opened = open_model(cfg.model)
+    cams, bg = render_cameras(cfg, opened)
+    draw = frame_renderer(opened, cfg.renderer, cfg.backend)
+    frames = [to_uint8(draw(cam, bg)) for cam in tqdm(cams, desc=f"render ({cfg.renderer})", unit="frame", file=sys.stderr)]
     out = Path(cfg.out)
     if out.suffix.lower() in (".gif", ".mp4"):
         import imageio.v3 as iio
@@ -163,14 +232,11 @@ def run_render(cfg: RenderConfig) -> int:
         if out.suffix.lower() == ".gif":
             iio.imwrite(tmp, np.stack(frames), duration=1000.0 / cfg.fps, loop=0)
         else:
-            try:
-                iio.imwrite(tmp, np.stack(frames), fps=cfg.fps)
-            except Exception as exc:  # no ffmpeg plugin
-                raise RuntimeError(f"writing {out} needs imageio-ffmpeg (pip install imageio-ffmpeg), or use .gif: {exc}")
+            iio.imwrite(tmp, np.stack(frames), fps=cfg.fps)
         tmp.replace(out)
     else:
         out.mkdir(parents=True, exist_ok=True)
         for cam, f in zip(cams, frames):
             save_png(out / f"{Path(cam.image_name or 'frame').stem}.png", f)
-    print(f"wrote {len(frames)} frames to {out}")
+    print(f"wrote {len(frames)} frames ({cfg.renderer} renderer) to {out}")
     return 0
