@@ -52,51 +52,21 @@ def gl():
 # ---- trained tiny models ---------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    from dpges.data.synth import SynthConfig, generate_scene
-
-    root = tmp_path_factory.mktemp("glscene") / "scene"
-    generate_scene(SynthConfig(out_dir=root, width=48, height=48, num_train=8, num_test=2, seed=3, num_points=3000))
-    return root
-
-
-def _train(scene, out, mode):
-    from dpges.train.config import TrainConfig
-    from dpges.train.pipeline import train
-
-    # stage A long enough for ~190 surfels (the tiny preset's 120 iterations leave one or two)
-    summary = train(TrainConfig(data=scene, out=out, preset="tiny", mode=mode, iters_a=600, iters_b=100,
-                                iters_c=150, budget=3000, threads=2), progress=False)
-    assert summary["finished"] and summary["n_surfels"] >= 50 and summary["n_gaussians"] >= 200
-    return out
-
-
-@pytest.fixture(scope="module")
-def full_run(scene, tmp_path_factory):
-    return _train(scene, tmp_path_factory.mktemp("glrun") / "full", "full")
-
-
-@pytest.fixture(scope="module")
-def ges_run(scene, tmp_path_factory):
-    return _train(scene, tmp_path_factory.mktemp("glrun") / "ges", "ges")
-
-
-def _test_cameras(scene, size=96):
+def _test_cameras(tiny_scene, size=96):
     from dpges.data.dataset import load_dataset
 
-    data = load_dataset(scene, num_random_points=0)
+    data = load_dataset(tiny_scene, num_random_points=0)
     return [v.camera.resized(size, size) for v in data.test + data.train[:1]], data.background
 
 
 @pytest.mark.parametrize("layers", [1, 3, 4])
-def test_parity_with_training_renderer_full_model(gl, full_run, scene, layers):
-    opened = open_model(full_run)
+def test_parity_with_training_renderer_full_model(gl, tiny_full_run, tiny_scene, layers):
+    opened = open_model(tiny_full_run)
     assert opened.settings_source == "the file" and opened.settings.num_layers == 3
     settings = RenderSettings(num_layers=layers, rim_weight=opened.settings.rim_weight,
                               background=opened.settings.background)
     r = GLRenderer(opened.model, settings, ctx=gl)
-    cams, bg = _test_cameras(scene)
+    cams, bg = _test_cameras(tiny_scene)
     for cam in cams:
         img = r.render(cam, background=bg)
         ref = reference(opened.model, settings, cam, bg)
@@ -106,16 +76,16 @@ def test_parity_with_training_renderer_full_model(gl, full_run, scene, layers):
     r.release()
 
 
-def test_parity_ges_mode_model_without_config(gl, ges_run, scene, tmp_path):
+def test_parity_ges_mode_model_without_config(gl, tiny_ges_run, tiny_scene, tmp_path):
     """A --mode ges model.ply alone (no config.json beside it) renders as GES mode: 1 layer, w = 255."""
     alone = tmp_path / "alone" / "model.ply"
     alone.parent.mkdir()
-    shutil.copy(ges_run / "model.ply", alone)
+    shutil.copy(tiny_ges_run / "model.ply", alone)
     opened = open_model(alone)
     assert opened.run_config == {}
     assert (opened.settings.num_layers, opened.settings.rim_weight) == (1, 255.0)
     r = GLRenderer(opened.model, opened.settings, ctx=gl)
-    cams, bg = _test_cameras(scene)
+    cams, bg = _test_cameras(tiny_scene)
     for cam in cams:
         img = r.render(cam, background=bg)
         ref = reference(opened.model, opened.settings, cam, bg)
@@ -126,9 +96,9 @@ def test_parity_ges_mode_model_without_config(gl, ges_run, scene, tmp_path):
     r.release()
 
 
-def test_ges_produced_file_renders_as_ges_mode(gl, full_run, scene, tmp_path):
+def test_ges_produced_file_renders_as_ges_mode(gl, tiny_full_run, tiny_scene, tmp_path):
     """A file as GES writes it (no dpges comments, no kind column) loads with GES's settings."""
-    m = load_ply(full_run / "model.ply")
+    m = load_ply(tiny_full_run / "model.ply")
     m.gaussians.sb = m.surfels.sb = None  # GES files hold SH colours
     m.settings = None
     tmp = tmp_path / "with_comments.ply"
@@ -139,7 +109,7 @@ def test_ges_produced_file_renders_as_ges_mode(gl, full_run, scene, tmp_path):
     opened = open_model(ges_file)
     assert opened.settings == RenderSettings.ges()
     r = GLRenderer(opened.model, opened.settings, ctx=gl)
-    cams, bg = _test_cameras(scene)
+    cams, bg = _test_cameras(tiny_scene)
     img = r.render(cams[0], background=bg)
     assert psnr(img, reference(opened.model, opened.settings, cams[0], bg)) >= MIN_PSNR
     r.release()

@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dpges: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:
         # Our error classes (DatasetError, SceneError, ...) are ValueError/RuntimeError
         # subclasses with messages written for the user: print them, not a traceback.
         if getattr(cfg, "debug", False) or __import__("os").environ.get("DPGES_DEBUG"):
