@@ -98,7 +98,7 @@ def gaussian_footprints(means, quats, scales, opacities, viewmat, K, width, heig
 
 def render(frags, gfoot, surfel_colours, surfel_eps, gauss_colours, width, height, background, num_layers=3,
            w=30.0):
-    """Per-pixel DP-GES composite (spec §4) from fragments and Gaussian footprints.
+    """Per-pixel DP-GES composite (METHOD.md §4) from fragments and Gaussian footprints.
 
     Returns a dict of numpy arrays: color_s (H,W,3), trans (H,W,K+1), ids, depths, depths_adj (H,W,K),
     d_cull, n_layers (H,W), color_g (H,W,3), weight_g (H,W), color (H,W,3).

@@ -1,4 +1,4 @@
-"""Joint-stage density control (spec §8.3) against hand-computed values."""
+"""Joint-stage density control (METHOD.md §8.3) against hand-computed values."""
 
 from __future__ import annotations
 

@@ -252,7 +252,7 @@ def test_peel_public_dispatch_uses_the_compiled_kernel(ext):
 
 
 def test_peel_equal_depth_surfels_are_ordered_by_id(ext):
-    """Two coplanar, identical surfels: layers (z, small id) then (z, large id) (spec §5.3-4)."""
+    """Two coplanar, identical surfels: layers (z, small id) then (z, large id) (METHOD.md §5.3-4)."""
     sc = random_scene(20, 20, 1, 0, seed=3, dtype=F64, s_sigma_px=(3.0, 3.5))
     sp, _ = _project(sc)
     dup = lambda t: torch.cat([t, t, t])  # noqa: E731

@@ -221,7 +221,7 @@ def test_sh_colour_dc_roundtrip_and_clamp(backend):
     sh = rgb_to_sh(rgb)[:, None, :]
     d = torch.nn.functional.normalize(torch.randn(2, 3, dtype=F64), dim=-1)
     assert torch.allclose(sh_colour(sh, d, 0, clamp=False, backend=backend), rgb)
-    assert torch.allclose(sh_colour(sh, d, 0, backend=backend), rgb.clamp(min=0))  # spec §12-A17
+    assert torch.allclose(sh_colour(sh, d, 0, backend=backend), rgb.clamp(min=0))  # METHOD.md §12-A17
     # extra (inactive) coefficients are ignored
     sh4 = torch.cat([sh, torch.randn(2, 3, 3, dtype=F64)], 1)
     assert torch.allclose(sh_colour(sh4, d, 0, backend=backend), sh_colour(sh, d, 0, backend=backend))

@@ -1,6 +1,6 @@
 """The one camera type of dpges, and conversions at the edges.
 
-Convention (see DESIGN.md):
+Convention (docs/METHOD.md §14.1):
 
 * ``R``, ``t`` map world to camera: ``x_cam = R @ x_world + t``.
 * Camera axes are OpenCV's: +x right, +y down, +z forward (into the scene).

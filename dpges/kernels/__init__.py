@@ -6,14 +6,14 @@ with ``backend="auto"|"cpp"|"torch"`` (see ``_build.resolve_backend``).
 
 | op | module | formula lives in |
 |---|---|---|
-| surfel ray-splat transforms, Gaussian EWA projection | ``projection`` (+ ``csrc/projection_math.h``) | spec §2.1, §2.2 |
-| SH / spherical-beta colour | ``colour`` | spec §2.3 |
-| DP-GES surfel peel (k-buffer, T_k, C_s, D~, d_cull) | ``peel`` (+ ``csrc/peel_math.h``) | spec §4.1-4.3, §5 |
-| transmittance-modulated sort-free Gaussian splat | ``splat`` (+ ``csrc/splat_math.h``) | spec §4.3, §5 |
-| composite C = (C_s + C_G)/(1 + W_G), full render | ``composite`` | spec §4.3 |
-| sorted 2DGS rasterizer (stage A) | ``raster2dgs`` | spec §8.1 |
-| sorted 3DGS rasterizer (stage B) | ``raster3dgs`` | spec §8.2 |
-| SSIM (loss and metric) | ``ssim`` | spec §7 |
+| surfel ray-splat transforms, Gaussian EWA projection | ``projection`` (+ ``csrc/projection_math.h``) | METHOD.md §2.1, §2.2 |
+| SH / spherical-beta colour | ``colour`` | METHOD.md §2.3 |
+| DP-GES surfel peel (k-buffer, T_k, C_s, D~, d_cull) | ``peel`` (+ ``csrc/peel_math.h``) | METHOD.md §4.1-4.3, §5 |
+| transmittance-modulated sort-free Gaussian splat | ``splat`` (+ ``csrc/splat_math.h``) | METHOD.md §4.3, §5 |
+| composite C = (C_s + C_G)/(1 + W_G), full render | ``composite`` | METHOD.md §4.3 |
+| sorted 2DGS rasterizer (stage A) | ``raster2dgs`` | METHOD.md §8.1 |
+| sorted 3DGS rasterizer (stage B) | ``raster3dgs`` | METHOD.md §8.2 |
+| SSIM (loss and metric) | ``ssim`` | METHOD.md §7 |
 
 Names are imported lazily so ``import dpges.kernels`` stays cheap.
 """

@@ -27,7 +27,7 @@ import torch
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 
-#: Flags measured on these machines (PLATFORM-NOTES): -O3 -march=native plus the fast-math
+#: Flags measured on these machines (measured on these 2-core machines; docs/ARCHITECTURE.md): -O3 -march=native plus the fast-math
 #: subset that lets gcc vectorise expf via libmvec.  Full -ffast-math is avoided so NaN checks
 #: keep working; inputs are validated in Python before the hot loop anyway.
 CXX_FLAGS = [

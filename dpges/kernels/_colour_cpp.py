@@ -1,7 +1,7 @@
 """Compiled (C++17/OpenMP) SH / spherical-beta colour with a hand-written backward.
 
 Same contract as :func:`dpges.kernels.colour.sh_colour` and :func:`~dpges.kernels.colour.sb_colour`
-(spec §2.3); the maths is in ``csrc/colour_math.h``, the launcher in ``csrc/colour.cpp``
+(METHOD.md §2.3); the maths is in ``csrc/colour_math.h``, the launcher in ``csrc/colour.cpp``
 (extension ``dpges_colour``).  Why compiled: the reference builds one (N,3) temporary per SH
 term, and their backward zero-fills (N,16,3) slices 16 times; at 100k primitives that cost more
 than the rasterizers.  Inputs are assumed validated by the public functions.

@@ -1,6 +1,6 @@
 """Compiled (C++17/OpenMP) DP-GES surfel peel with a hand-written backward.
 
-Same contract as :func:`dpges.kernels.peel.surfel_peel` (spec §4.1-4.2, §5.1 S3, §5.2 S3'); the
+Same contract as :func:`dpges.kernels.peel.surfel_peel` (METHOD.md §4.1-4.2, §5.1 S3, §5.2 S3'); the
 maths is in ``csrc/peel_math.h`` and the tile launcher in ``csrc/peel_splat.cpp``
 (extension ``dpges_peel_splat``).  Inputs are assumed validated by the public function.
 

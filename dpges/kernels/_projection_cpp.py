@@ -1,7 +1,7 @@
 """Compiled (C++17/OpenMP) surfel and Gaussian projection with a hand-written backward.
 
 Same contract as :func:`dpges.kernels.projection.project_surfels` and
-:func:`~dpges.kernels.projection.project_gaussians` (spec §2.1, §2.2); the per-primitive maths
+:func:`~dpges.kernels.projection.project_gaussians` (METHOD.md §2.1, §2.2); the per-primitive maths
 is in ``csrc/projection_math.h``, the launcher in ``csrc/projection.cpp`` (extension
 ``dpges_projection``).  Why compiled: the reference is dozens of small (N,)-sized torch ops per
 call and more in its autograd backward; at 3k surfels + 20k Gaussians that cost ~20 ms of an

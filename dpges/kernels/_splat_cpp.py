@@ -1,6 +1,6 @@
 """Compiled (C++17/OpenMP) transmittance-modulated sort-free Gaussian splat, hand-written backward.
 
-Same contract as :func:`dpges.kernels.splat.gaussian_splat` (spec §4.3, §5.1 G3, §5.2 G3'); the
+Same contract as :func:`dpges.kernels.splat.gaussian_splat` (METHOD.md §4.3, §5.1 G3, §5.2 G3'); the
 maths is in ``csrc/splat_math.h`` and the tile launcher in ``csrc/peel_splat.cpp`` (extension
 ``dpges_peel_splat``).  Inputs are assumed validated by the public function.
 

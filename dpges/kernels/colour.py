@@ -100,7 +100,7 @@ def eval_sh(sh: Tensor, dirs: Tensor, degree: int) -> Tensor:
 
 
 def sh_colour(sh: Tensor, dirs: Tensor, degree: int, clamp: bool = True, backend: str = "auto") -> Tensor:
-    """c(v) = max(0, 0.5 + eval_sh) (spec §2.3; clamp at 0 per §12-A17).
+    """c(v) = max(0, 0.5 + eval_sh) (METHOD.md §2.3; clamp at 0 per §12-A17).
 
     Args:
         sh: (N,C,3).  dirs: (N,3).  degree: 0..3.  clamp: clamp at 0 (default, A17).
@@ -117,7 +117,7 @@ def sh_colour(sh: Tensor, dirs: Tensor, degree: int, clamp: bool = True, backend
 
 
 def sb_colour(sh: Tensor, sb: Tensor, dirs: Tensor, sh_degree: int = 0, backend: str = "auto") -> Tensor:
-    """Spherical-beta colour (DBS, spec §2.3).
+    """Spherical-beta colour (DBS, METHOD.md §2.3).
 
     Args:
         sh: (N,C,3) SH part (DBS default degree 0: DC only).

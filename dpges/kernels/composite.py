@@ -1,6 +1,6 @@
 """Final DP-GES composite, and the one-call renderer used by training and tests.
 
-``composite`` implements C = (C_s + C_G) / (W_s + W_G) with W_s = 1 (spec §4.3).
+``composite`` implements C = (C_s + C_G) / (W_s + W_G) with W_s = 1 (METHOD.md §4.3).
 ``render_dpges`` chains projection -> colour -> surfel peel -> Gaussian splat -> composite for
 one camera and returns every intermediate result.
 """
@@ -31,7 +31,7 @@ def composite(c_s: Tensor, c_g: Tensor, w_g: Tensor) -> Tensor:
     """C = (C_s + C_G) / (1 + W_G).
 
     Args:
-        c_s: (H,W,3) surfel composite (unit weight, spec §4.2).
+        c_s: (H,W,3) surfel composite (unit weight, METHOD.md §4.2).
         c_g: (H,W,3) Gaussian colour sum.  w_g: (H,W) Gaussian weight sum (>= 0).
     Returns:
         (H,W,3).
@@ -55,7 +55,7 @@ class SurfelParams:
     sh: Tensor
     """(N,C,3) SH coefficients (the SH part of SB when ``sb`` is set)."""
     eps: Tensor
-    """(N,) depth margins epsilon (spec §6); no grad is used."""
+    """(N,) depth margins epsilon (METHOD.md §6); no grad is used."""
     sb: Tensor | None = None
     """(N,L,6) spherical-beta lobes, or None for the SH colour model."""
 
@@ -144,7 +144,7 @@ def _colours(sh: Tensor, sb: Tensor | None, means: Tensor, campos: Tensor, sh_de
     dirs = view_dirs(means, campos)
     deg = _degree(sh, sh_degree)
     if sb is None:
-        return sh_colour(sh, dirs, deg, clamp=True, backend=backend)  # clamp at 0: spec §12-A17
+        return sh_colour(sh, dirs, deg, clamp=True, backend=backend)  # clamp at 0: METHOD.md §12-A17
     return sb_colour(sh, sb, dirs, deg, backend=backend)
 
 
@@ -158,7 +158,7 @@ def render_dpges(
     background: Tensor,
     options: RenderOptions | None = None,
 ) -> RenderOutput:
-    """Render one view with the DP-GES model (spec §4).
+    """Render one view with the DP-GES model (METHOD.md §4).
 
     Args:
         surfels, gaussians: activated parameters.

@@ -1,4 +1,4 @@
-"""Depth-map geometry: back-projection and the depth-to-normal operator V(D) (spec §7, 2DGS).
+"""Depth-map geometry: back-projection and the depth-to-normal operator V(D) (METHOD.md §7, 2DGS).
 
 Used by 2DGS's normal-consistency loss in stage A (1 - n_render . V(D_surf)) and by the optional
 L_geo of stage C.  Pure PyTorch, differentiable in the depth map.

@@ -9,12 +9,12 @@ Model, per pixel centre x = (i + 0.5, j + 0.5):
 * surfel n is *considered* iff ``valid[n]`` and |x - means2d[n]| <= radii[n] on both axes (the
   box is conservative, so this only saves work);
 * it yields one fragment iff p2 != 0, z >= near and G = exp(-(u^2+v^2)/2) >= 1/255
-  (support G >= 1/255, spec §12-A1), with the 2DGS ray-splat intersection (see
+  (support G >= 1/255, METHOD.md §12-A1), with the 2DGS ray-splat intersection (see
   :func:`ray_splat`);
-* layers 1..K are the K smallest fragments under the lexicographic key (z, n) (spec §4.1);
+* layers 1..K are the K smallest fragments under the lexicographic key (z, n) (METHOD.md §4.1);
 * A_k = min(1, w G_k), T_0 = 1, T_k = T_{k-1} (1 - A_k), C_s = sum_k A_k T_{k-1} C_k + T_K C_b;
-  missing layers have A = 0, D = +inf, id = -1 (spec §12-A18);
-* D~_k = D_k + eps_{id_k}, made monotone by a running max (spec §4.3, §12-A2/A3);
+  missing layers have A = 0, D = +inf, id = -1 (METHOD.md §12-A18);
+* D~_k = D_k + eps_{id_k}, made monotone by a running max (METHOD.md §4.3, §12-A2/A3);
   k* = the first k with T_k == 0, else K; d_cull = D~_{k*}.
 
 Memory of the reference: it materialises every (surfel, pixel-in-box) pair (about 40 floats
@@ -132,7 +132,7 @@ def pixel_centres(pix: Tensor, width: int, dtype: torch.dtype) -> tuple[Tensor, 
 
 
 def ray_splat(M: Tensor, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """2DGS ray-splat intersection at pixel centres (spec §2.1).
+    """2DGS ray-splat intersection at pixel centres (METHOD.md §2.1).
 
     Args:
         M: (P,3,3) transmats with rows T_u, T_v, T_w.  x, y: (P,) pixel coordinates.
@@ -246,7 +246,7 @@ def surfel_peel_reference(
     fragments; (3) sort fragments by (pixel, z, id) with stable sorts and keep the first K per
     pixel (rank = position minus the pixel's start in the sorted list); (4) recompute the kept
     fragments' u, v, G, z with grad and scatter them into dense (H*W, K) layers; (5) the
-    composite. Only the discrete choices of step (3) are made without grad (spec §4.4).
+    composite. Only the discrete choices of step (3) are made without grad (METHOD.md §4.4).
     """
     H, W, K = height, width, num_layers
     HW = H * W
@@ -285,7 +285,7 @@ def surfel_peel_reference(
         ids = torch.full((HW * K,), -1, dtype=torch.int32, device=dev).index_put((slot,), s_prim.to(torch.int32))
         inf = torch.full((HW * K,), float("inf"), dtype=dt, device=dev)
         depths = inf.index_put((slot,), z_k.detach())
-        # Margins on every threshold (spec §12-A2), each layer with its own surfel's eps (A3).
+        # Margins on every threshold (METHOD.md §12-A2), each layer with its own surfel's eps (A3).
         adj = inf.index_put((slot,), z_k.detach() + eps.detach()[s_prim])
         depths = depths.reshape(HW, K)
         depths_adj = torch.cummax(adj.reshape(HW, K), dim=1).values

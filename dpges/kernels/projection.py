@@ -12,7 +12,7 @@
   since the compiled op has no camera gradient).  Both give the same radii and valid flags and
   agree to rounding on everything else (tests/test_projection_cpp.py).
 
-Conventions (DESIGN.md, kernels contract): ``viewmat`` (4,4) is world->camera with OpenCV axes
+Conventions (docs/METHOD.md §14.1, kernels contract): ``viewmat`` (4,4) is world->camera with OpenCV axes
 (+z forward); ``K`` (3,3) maps camera points to continuous pixel coordinates
 x = fx*X/Z + cx, y = fy*Y/Z + cy; pixel (i, j) has its centre at (i + 0.5, j + 0.5).
 
@@ -50,7 +50,7 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     """Rotation matrices from raw quaternions.
 
     Args:
-        quats: (N,4) raw (w, x, y, z), real part first; normalised here (spec §2.1).
+        quats: (N,4) raw (w, x, y, z), real part first; normalised here (METHOD.md §2.1).
     Returns:
         (N,3,3) R with the usual unit-quaternion formula, e.g. R[0,0] = 1 - 2(y^2 + z^2).
     """
@@ -111,7 +111,7 @@ def project_surfels(
     cutoff: float = CUTOFF,
     backend: str = "auto",
 ) -> SurfelProjection:
-    """Project surfels (2D discs) into a camera (spec §2.1).
+    """Project surfels (2D discs) into a camera (METHOD.md §2.1).
 
     Args:
         means: (N,3) centres p.
@@ -249,7 +249,7 @@ def project_gaussians(
     clamp: float = FRUSTUM_CLAMP,
     backend: str = "auto",
 ) -> GaussianProjection:
-    """EWA projection of 3D Gaussians with the GES/Mip-Splatting 2D filter (spec §2.2).
+    """EWA projection of 3D Gaussians with the GES/Mip-Splatting 2D filter (METHOD.md §2.2).
 
     Args:
         means: (M,3).  quats: (M,4) raw (w,x,y,z).  scales: (M,3) activated.

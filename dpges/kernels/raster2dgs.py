@@ -1,4 +1,4 @@
-"""Sorted 2DGS rasterizer (stage A, spec §8.1): front-to-back alpha compositing of surfels.
+"""Sorted 2DGS rasterizer (stage A, METHOD.md §8.1): front-to-back alpha compositing of surfels.
 
 The caller projects with :func:`dpges.kernels.projection.project_surfels` (``cutoff=3.0`` as in
 2DGS) and evaluates the colours itself; this op composites.  Two implementations, one contract:

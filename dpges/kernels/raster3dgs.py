@@ -1,4 +1,4 @@
-"""Sorted 3DGS rasterizer with a Gaussian kernel (stage B, spec §8.2).
+"""Sorted 3DGS rasterizer with a Gaussian kernel (stage B, METHOD.md §8.2).
 
 Stage B trains Gaussians with DBS-MCMC whose Beta kernel is replaced by the Gaussian kernel, so
 it needs a plain 3DGS front-to-back rasterizer.  The caller projects with

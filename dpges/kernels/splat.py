@@ -7,7 +7,7 @@ Model, per pixel centre x = (i + 0.5, j + 0.5), for Gaussian i with d = x - mean
 
 * considered iff valid_i and |d|_inf <= radii_i (the square box, both axes);
 * alpha_i = opacity_i exp(-0.5 (a dx^2 + 2 b dx dy + c dy^2)); contributes iff alpha_i >= 1/255
-  (no 0.99 clamp, spec §2.2) and depth_i < d_cull(x) (the culling indicator 1_dt, spec §4.3);
+  (no 0.99 clamp, METHOD.md §2.2) and depth_i < d_cull(x) (the culling indicator 1_dt, METHOD.md §4.3);
 * t_s = T_m with m = #{j in 1..K-1 : D~_j(x) <= depth_i} (margin-adjusted thresholds, §12-A2);
 * C_G = sum_i c_i alpha_i t_s, W_G = sum_i alpha_i t_s (order-free sums).
 
@@ -153,10 +153,10 @@ def gaussian_splat_reference(
         prim, pix = box_pixel_pairs(means2d, radii, radii, valid, W, H)
         al = alpha_of(prim, pix, means2d, conics, opacities)
         d = depths[prim]
-        keep = (al >= MIN_G) & (d < d_cull.reshape(HW)[pix])  # 1_dt (spec §4.3)
+        keep = (al >= MIN_G) & (d < d_cull.reshape(HW)[pix])  # 1_dt (METHOD.md §4.3)
         prim, pix, d = prim[keep], pix[keep], d[keep]
         if K > 1:
-            # t_s lookup on margin-adjusted depths (spec §12-A2): m = #{j < K : D~_j <= d}.
+            # t_s lookup on margin-adjusted depths (METHOD.md §12-A2): m = #{j < K : D~_j <= d}.
             layer = (depths_adj.reshape(HW, K)[pix, : K - 1] <= d[:, None]).sum(1)
         else:
             layer = torch.zeros_like(pix)

@@ -1,6 +1,6 @@
 """The scene representation: surfel and Gaussian parameter sets and the ``model.ply`` format.
 
-No training logic lives here (DESIGN.md, layer 2).
+No training logic lives here (docs/ARCHITECTURE.md, layer 2).
 """
 
 from .params import (

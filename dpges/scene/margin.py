@@ -1,12 +1,12 @@
-"""The surfel depth margin ε (spec §6) and surfel-neighbourhood queries.
+"""The surfel depth margin ε (METHOD.md §6) and surfel-neighbourhood queries.
 
 * Initial value, as GES states it: ε⁰_i = c · (s_u,i + s_v,i) with activated scales and
-  c = 2 (the DP-GES supplement; GES's code effectively uses 1.75 — spec §12-A7).
+  c = 2 (the DP-GES supplement; GES's code effectively uses 1.75 — METHOD.md §12-A7).
 * KNN smoothing: ε_i = median_{j ∈ KNN16(i)} ε⁰_j over the 16 nearest surfel centres,
   the surfel itself included; the lower middle value for the even count (torch.median),
-  spec §12-A8.
+  METHOD.md §12-A8.
 * ``mean_margin_near``: for query points (Gaussian centres), the mean ε of their 16 nearest
-  surfels — the large-Gaussian split test of spec §8.3.
+  surfels — the large-Gaussian split test of METHOD.md §8.3.
 
 Neighbour search uses scipy's cKDTree (exact, O(N log N)), on CPU copies of the centres.
 """

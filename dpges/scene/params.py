@@ -11,9 +11,9 @@ conventions follow the spec (§2.1-2.3) and GES/3DGS so files and formulas carry
 * spherical-beta (SB) lobes, when used, are ``(N, K, 6)`` raw ``(r, g, b, theta, phi, beta~)``
   (DBS layout: rho_k = softplus_beta(rgb), mu_k from (theta, phi), exponent 4 exp(beta~));
 * Gaussian opacity has two activations: ``"sigmoid"`` during the initialisation stages and
-  ``"linear"`` (clamp at 0, i.e. ReLU) in the joint stage, as GES does (spec §2.2);
+  ``"linear"`` (clamp at 0, i.e. ReLU) in the joint stage, as GES does (METHOD.md §2.2);
 * surfels have no opacity parameter (their alpha is min(1, w G)); they carry a depth
-  margin ``eps`` (N,) in view-depth units that is computed, not optimised (spec §6).
+  margin ``eps`` (N,) in view-depth units that is computed, not optimised (METHOD.md §6).
 """
 
 from __future__ import annotations
@@ -318,7 +318,7 @@ class _PrimitiveSet:
 
 @dataclass
 class GaussianSet(_PrimitiveSet):
-    """M 3D Gaussians (spec §2.2), raw parameters.
+    """M 3D Gaussians (METHOD.md §2.2), raw parameters.
 
     Activated: position ``means``; rotation ``rotations()`` = q/|q|; scales ``scales()`` =
     exp(log_scales); peak opacity ``opacities()`` = sigmoid(raw) or max(raw, 0).
@@ -361,7 +361,7 @@ class GaussianSet(_PrimitiveSet):
                               sh=self.sh, sb=self.sb)
 
     def switch_to_linear_opacity(self) -> "GaussianSet":
-        """Switch to the joint-stage linear activation in place (spec §2.2, GES ``change_opac_act_linear``).
+        """Switch to the joint-stage linear activation in place (METHOD.md §2.2, GES ``change_opac_act_linear``).
 
         opacity_raw <- sigmoid(opacity_raw), so ``opacities()`` is unchanged; the new raw tensor is
         a fresh leaf (``requires_grad`` kept), so an optimiser must re-register it. No-op if already
@@ -444,7 +444,7 @@ class GaussianSet(_PrimitiveSet):
 
 @dataclass
 class SurfelSet(_PrimitiveSet):
-    """N surfels: oriented 2D discs (spec §2.1), raw parameters.
+    """N surfels: oriented 2D discs (METHOD.md §2.1), raw parameters.
 
     Local frame R = R(q/|q|); tangent axes t_u = s_u R[:,0], t_v = s_v R[:,1]; normal R[:,2].
     Alpha is min(1, w G(u, v)) with a shared constant w, so there is no opacity parameter.

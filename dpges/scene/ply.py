@@ -1,4 +1,4 @@
-"""``model.ply``: read and write DP-GES models in the GES file layout (spec §2.4).
+"""``model.ply``: read and write DP-GES models in the GES file layout (METHOD.md §2.4).
 
 Layout written by :func:`save_ply` (one ``vertex`` element, binary little-endian, one row per
 primitive, Gaussians first, then surfels):

@@ -1,4 +1,4 @@
-"""The training configuration: one flat dataclass, presets, and variant switches (spec §8).
+"""The training configuration: one flat dataclass, presets, and variant switches (METHOD.md §8).
 
 Fields left at ``None`` are filled from the preset (``resolve``); the resolved config is what a
 run saves to ``OUT/config.json`` and what ``--resume`` checks against.
@@ -6,10 +6,10 @@ run saves to ``OUT/config.json`` and what ``--resume`` checks against.
 Presets:
 
 * ``paper`` — the paper's schedule for a GPU: stage A 20k, stage B 20k, stage C 25k
-  iterations, primitive budget per dataset (spec §8.2 table; 150k for NeRF-Synthetic).
+  iterations, primitive budget per dataset (METHOD.md §8.2 table; 150k for NeRF-Synthetic).
 * ``cpu``   — the same pipeline scaled to 2 CPU cores (fewer iterations, smaller budget).
 
-Modes (the paper's variants, spec §8.4):
+Modes (the paper's variants, METHOD.md §8.4):
 
 * ``full`` — DP-GES Full: SB colour, MCMC Gaussians (stage B), splitting, KNN ε.
 * ``base`` — DP-GES Base: SH colour, GES densification (Gaussians = leftover 2DGS splats).
@@ -46,7 +46,7 @@ PRESETS: dict[str, dict] = {
 }
 
 MODES: dict[str, dict] = {
-    # contrib_prune off for MCMC Gaussians: spec §12-A13 ("disable it if the MCMC-initialised set
+    # contrib_prune off for MCMC Gaussians: METHOD.md §12-A13 ("disable it if the MCMC-initialised set
     # loses quality") — on lego it removed 71% of them in its first call
     "full": dict(colour="sb", gaussian_init="mcmc", num_layers=3, rim_weight=30.0, trans_grad=True, split=True,
                  eps_smooth=True, contrib_prune=False),
@@ -138,7 +138,7 @@ class TrainConfig:
     densify_until_a: Optional[int] = None
     """Stage A densifies until this iteration."""
     eps_recompute_at: Optional[int] = None
-    """Stage C iteration at which eps is recomputed (spec §6)."""
+    """Stage C iteration at which eps is recomputed (METHOD.md §6)."""
     split_every: Optional[int] = None
     """Stage C large-Gaussian split interval."""
     add_every: Optional[int] = None

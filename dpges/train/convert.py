@@ -1,9 +1,9 @@
-"""Hand-over between stages: colour-model conversion (spec §8.1, §8.2, §12-A16).
+"""Hand-over between stages: colour-model conversion (METHOD.md §8.1, §8.2, §12-A16).
 
 * SH -> SB (DP-GES Full): keep the SH DC as the SB base colour (DBS uses SH degree 0 for the
   base), add K lobes initialised as DBS does (θ ~ U[0, π], φ ~ U[0, 2π], b̃ = 0) with raw lobe
   colour ``lobe_rgb`` (−0.5 for primitives coming from 2DGS so that softplus_β ≈ 0.004 and the
-  colour does not shift; spec §8.1).
+  colour does not shift; METHOD.md §8.1).
 * SB -> SH (Base / GES modes): drop the lobes, zero-pad SH to the requested degree.
 """
 

@@ -1,4 +1,4 @@
-"""Adaptive density control of the joint stage (spec §8.3), on a :class:`ParamStore`.
+"""Adaptive density control of the joint stage (METHOD.md §8.3), on a :class:`ParamStore`.
 
 Row operations on the ``"s."`` (surfels) and ``"g."`` (Gaussians) parameter groups:
 
@@ -37,7 +37,7 @@ class TrainingError(RuntimeError):
 def split_large_gaussians(store: ParamStore, surfel_means: torch.Tensor, surfel_eps: torch.Tensor, *,
                           k: int = 16, factor: float = 2.0, n_children: int = 2,
                           generator: torch.Generator | None = None) -> int:
-    """Split oversized Gaussians (spec §8.3, supplement §9).  Returns the number of parents split."""
+    """Split oversized Gaussians (METHOD.md §8.3, supplement §9).  Returns the number of parents split."""
     g = store.prefix("g")
     if g["means"].shape[0] == 0 or surfel_means.shape[0] == 0:
         return 0
@@ -139,7 +139,7 @@ def new_gaussians_at(points: torch.Tensor, like: dict[str, torch.Tensor], *,
 
 
 def additions_per_call(budget: int, n_now: int, n_start: int, calls: int = 10) -> int:
-    """N_add = min(budget − N, ceil((budget − N_0)/calls)) (spec §8.3)."""
+    """N_add = min(budget − N, ceil((budget − N_0)/calls)) (METHOD.md §8.3)."""
     if n_now >= budget:
         return 0
     return int(min(budget - n_now, math.ceil(max(budget - n_start, 0) / calls)))

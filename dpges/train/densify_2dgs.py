@@ -1,4 +1,4 @@
-"""Adaptive density control of 2DGS/3DGS (stage A, spec §8.1), on a :class:`ParamStore`.
+"""Adaptive density control of 2DGS/3DGS (stage A, METHOD.md §8.1), on a :class:`ParamStore`.
 
 The splats live in the store under one prefix (stage A uses ``"a"``) with the fields
 ``means`` (N,3), ``quats`` (N,4), ``log_scales`` (N,D) (D = 2 for 2D Gaussians, 3 for 3D),

@@ -1,4 +1,4 @@
-"""The DP-GES losses (spec §7) and the 2DGS stage-A regularisers.
+"""The DP-GES losses (METHOD.md §7) and the 2DGS stage-A regularisers.
 
 L = L_rgb + λ1 L_s + λ2 L_scale + λ3 L_t (+ L_geo)
 
@@ -6,7 +6,7 @@ L = L_rgb + λ1 L_s + λ2 L_scale + λ3 L_t (+ L_geo)
 * L_s     = L1(C_s, I): the surfels alone fit the coarse appearance.
 * L_scale = mean_i exp((s̃_u + s̃_v)/2) = mean_i sqrt(s_u s_v) over surfels.
 * L_t     = (1/HW) Σ_x M(x) (1 − T_K(x))²,  M = 1[n_layers ≥ 2].
-* Geometry (optional, spec §7 reconstruction): L_sd = mean |D_s − D_r|, L_sn = mean(1 − N_s·N_r),
+* Geometry (optional, METHOD.md §7 reconstruction): L_sd = mean |D_s − D_r|, L_sn = mean(1 − N_s·N_r),
   L_sdn = mean(1 − N_s·V(D_s)) over pixels with 1 − T_K > 0.5.
 """
 

@@ -1,4 +1,4 @@
-"""3DGS-MCMC densification on a :class:`ParamStore` (stage B, spec §8.2).
+"""3DGS-MCMC densification on a :class:`ParamStore` (stage B, METHOD.md §8.2).
 
 The Gaussians of one prefix (``"g."``: ``means``, ``quats``, ``log_scales``, ``opacity_raw`` (a
 sigmoid logit), colour fields) are treated as samples of an MCMC chain (3DGS-MCMC, Kheradmand
@@ -158,7 +158,7 @@ def grow(store: ParamStore, cap: int, prefix: str = "g", *, rate: float = 0.05, 
 
 
 def noise_gate(opacities: torch.Tensor, power: float = 100.0) -> torch.Tensor:
-    """(1 − o)^power: ~1 for dead Gaussians, vanishing for opaque ones (spec §8.2, DBS)."""
+    """(1 − o)^power: ~1 for dead Gaussians, vanishing for opaque ones (METHOD.md §8.2, DBS)."""
     return torch.pow((1.0 - opacities).clamp_min(0.0), power)
 
 

@@ -1,4 +1,4 @@
-"""Stage A: 2DGS from the initial points, giving the surfels (spec §8.1).
+"""Stage A: 2DGS from the initial points, giving the surfels (METHOD.md §8.1).
 
 Initialisation (2DGS, facts; code written here): one 2D Gaussian per initial point, isotropic
 scale s = sqrt(mean squared distance to the 3 nearest neighbours) (clamped at 1e-7 before the
@@ -29,7 +29,7 @@ background, at it == densify_from), while it < densify_until.
 
 Schedule rule.  ``preset == "paper"`` uses the 2DGS numbers unchanged: densify every 100 from
 500, opacity reset every 3000, SH degree +1 every 1000, normal loss after 7000, xyz schedule
-over 30000 steps (the 2DGS schedule length; the stage has 20k iterations, spec §8.1).  Short
+over 30000 steps (the 2DGS schedule length; the stage has 20k iterations, METHOD.md §8.1).  Short
 presets ("cpu", "tiny") scale every one of these intervals by r = iters_a / 20000 (the paper's
 stage length), rounding to the nearest integer and at least 1: e.g. cpu (3000 iterations, r =
 0.15) densifies every 15 from 75, resets every 450, raises the SH degree every 150, starts the
@@ -50,7 +50,7 @@ fraction of the stage):
 Output (:meth:`StageA.result`): the splats with opacity > 0.8 as surfels (position, rotation,
 2 scales, SH; eps = 0, stage C computes it), the others as 3D Gaussians (GES-mode leftovers,
 scale_3 = 0.1 · mean(s_u, s_v), their sigmoid opacity), and with cfg.geo the reference depth
-and normal maps of every training view rendered with the final parameters (spec §7).
+and normal maps of every training view rendered with the final parameters (METHOD.md §7).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Stage B: Gaussian initialisation with DBS-MCMC, its Beta kernel replaced by a Gaussian (spec §8.2).
+"""Stage B: Gaussian initialisation with DBS-MCMC, its Beta kernel replaced by a Gaussian (METHOD.md §8.2).
 
 Initialisation (from ``data.points`` / ``data.colors``, or with ``cfg.init_b = "splats"`` from
 stage A's splat centres and DC colours (:func:`splat_points`); at most ``cap_B`` of them,
@@ -36,7 +36,7 @@ f = min(1, total / 20 000):
 (``every`` keeps a floor of 10 iterations so that relocated Gaussians get some optimisation
 before they are judged again).  At each scheduled i with start < i < until: relocate the dead
 Gaussians (σ ≤ 0.005) onto live ones drawn ∝ σ, then grow by 5 % up to
-cap_B = 0.5 · cfg.budget (spec §12-A15).
+cap_B = 0.5 · cfg.budget (METHOD.md §12-A15).
 
 ``result()`` is a :class:`GaussianSet` with sigmoid opacity (stage C switches it to linear).
 """

@@ -1,4 +1,4 @@
-"""Stage C: joint DP-GES optimisation of surfels and Gaussians (spec §8.3).
+"""Stage C: joint DP-GES optimisation of surfels and Gaussians (METHOD.md §8.3).
 
 Per iteration: one training view, the differentiable DP-GES render (peel + sort-free splat +
 composite, ``dpges.kernels.composite.render_dpges``), the loss

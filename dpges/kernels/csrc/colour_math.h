@@ -1,6 +1,6 @@
 // Per-primitive view-dependent colour: real SH (3DGS basis) and spherical beta (DBS), forward and
 // backward.  Header-only (DPGES_HD) so that a CUDA launcher can reuse it; the CPU launcher is
-// colour.cpp.  Reference: dpges/kernels/colour.py (eval_sh, sh_colour, sb_colour), spec §2.3.
+// colour.cpp.  Reference: dpges/kernels/colour.py (eval_sh, sh_colour, sb_colour), METHOD.md §2.3.
 #pragma once
 #include "dpges_common.h"
 

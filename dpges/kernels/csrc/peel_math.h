@@ -1,4 +1,4 @@
-// Per-pixel maths of the DP-GES surfel peel (spec §4.1, §4.2, §5.1 S3, §5.2 S3').
+// Per-pixel maths of the DP-GES surfel peel (METHOD.md §4.1, §4.2, §5.1 S3, §5.2 S3').
 //
 // Header-only and launcher-agnostic (DPGES_HD): the CPU/OpenMP launcher in peel_splat.cpp and a
 // future CUDA launcher call the same functions, so the two agree bit for bit on the maths.

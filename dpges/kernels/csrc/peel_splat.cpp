@@ -2,7 +2,7 @@
 // hand-written backward (extension "dpges_peel_splat").  The per-pixel maths is in peel_math.h
 // and splat_math.h; this file does binning, the tile loops and the gradient reductions.
 //
-// Design (PLATFORM-NOTES):
+// Design (measured on these 2-core machines; docs/ARCHITECTURE.md):
 //  * Binning: every primitive's exact-test screen box (|x - mean|_inf <= radius per axis) is
 //    widened by one pixel and mapped to 16x16 tiles.  An "entry" is one (primitive, tile) pair;
 //    entries are numbered primitive-major, and each tile lists its entries in increasing order
@@ -13,7 +13,7 @@
 //    pixels: no atomics), and per-pixel sums run in primitive index order, whatever the tiling.
 //  * Peel: a branch-free (z, id)-ordered k-buffer per pixel, updated in the SIMD lanes; each
 //    layer remembers its entry, so the backward revisits only the <= K stored layers and adds
-//    their gradients straight into the entry (spec §5.2 S3').
+//    their gradients straight into the entry (METHOD.md §5.2 S3').
 //  * Splat: per-Gaussian constants are gathered once into tile order; rows and columns outside
 //    the ellipse alpha >= 1/255 are skipped (a conservative bound; lanes are tested exactly);
 //    exp is inlined (splat_math.h) so that the lane loops need no library call.

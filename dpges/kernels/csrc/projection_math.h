@@ -2,7 +2,7 @@
 // 3D Gaussians (EWA with the mip filter and opacity compensation).  Header-only (DPGES_HD) so that
 // a CUDA launcher can reuse it; the CPU launcher is projection.cpp.
 // Reference: dpges/kernels/projection.py (_project_surfels_reference,
-// _project_gaussians_reference), spec §2.1, §2.2.
+// _project_gaussians_reference), METHOD.md §2.1, §2.2.
 //
 // Matrices are row-major 3x3 arrays, m[3 * row + col].  Every scalar constant of the reference
 // that torch casts to the tensor dtype (near, cutoff, mip, 1e-6, the clamp limits, -1/cutoff^2)

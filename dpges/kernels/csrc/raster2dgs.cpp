@@ -1,4 +1,4 @@
-// CPU/OpenMP launcher of the sorted 2DGS rasterizer (stage A, spec §8.1).
+// CPU/OpenMP launcher of the sorted 2DGS rasterizer (stage A, METHOD.md §8.1).
 // The maths is in raster2dgs_math.h; this file does binning, the tile loops and the reductions.
 //
 // Binning: each valid primitive g gets the integer pixel box of centres inside

@@ -1,4 +1,4 @@
-// Per-(pixel, surfel) maths of the sorted 2DGS rasterizer (stage A, spec §8.1).
+// Per-(pixel, surfel) maths of the sorted 2DGS rasterizer (stage A, METHOD.md §8.1).
 //
 // Header-only and launcher-agnostic (DPGES_HD): the CPU/OpenMP launcher raster2dgs.cpp and a
 // future CUDA launcher call the same functions.  Every function is branch-free (selects, not

@@ -1,4 +1,4 @@
-// Sorted 3DGS rasterizer with a Gaussian kernel (stage B, spec §8.2): CPU launcher.
+// Sorted 3DGS rasterizer with a Gaussian kernel (stage B, METHOD.md §8.2): CPU launcher.
 //
 // The maths is in raster3dgs_math.h; this file does tile binning, the OpenMP loops, and the
 // deterministic gradient reduction. The contract (and the PyTorch oracle) is

@@ -1,4 +1,4 @@
-// Per-(pixel, Gaussian) maths of the sorted 3DGS rasterizer (stage B, spec §8.2).
+// Per-(pixel, Gaussian) maths of the sorted 3DGS rasterizer (stage B, METHOD.md §8.2).
 //
 // Header-only and device-agnostic (DPGES_HD) so that a CUDA launcher can reuse it; the CPU
 // launcher is raster3dgs.cpp. Every function works on scalars so that the launcher's pixel

@@ -1,4 +1,4 @@
-// Per-(Gaussian, pixel) maths of the transmittance-modulated sort-free splat (spec §4.3,
+// Per-(Gaussian, pixel) maths of the transmittance-modulated sort-free splat (METHOD.md §4.3,
 // §5.1 G3, §5.2 G3').
 //
 // Header-only and launcher-agnostic (DPGES_HD) so a CUDA launcher can reuse it.
