@@ -50,6 +50,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from dpges.kernels.colour import sb_colour, sh_colour, sh_to_rgb, view_dirs
+from dpges.kernels.composite import GaussianParams
 from dpges.kernels.projection import camera_position, project_gaussians
 from dpges.kernels.raster3dgs import rasterize_3dgs
 from dpges.scene.params import GaussianSet, num_sh_coeffs, rgb_to_sh
@@ -189,13 +190,11 @@ class StageB:
         return i < self.sched["until"]
 
     # -- rendering -------------------------------------------------------------------------
-    def _colours(self, means: torch.Tensor, campos: torch.Tensor, degree: int) -> torch.Tensor:
-        s = self.store
-        dirs = view_dirs(means, campos)
-        sh = torch.cat([s["g.sh_dc"], s["g.sh_rest"]], 1) if "g.sh_rest" in s.tensors else s["g.sh_dc"]
+    def _colours(self, g: GaussianParams, campos: torch.Tensor, degree: int) -> torch.Tensor:
+        dirs = view_dirs(g.means, campos)
         if self.colour == "sb":
-            return sb_colour(sh, s["g.sb"], dirs, sh_degree=0, backend=self.cfg.backend)
-        return sh_colour(sh, dirs, degree, backend=self.cfg.backend)
+            return sb_colour(g.sh, g.sb, dirs, sh_degree=0, backend=self.cfg.backend)
+        return sh_colour(g.sh, dirs, degree, backend=self.cfg.backend)
 
     def render(self, camera, *, degree: int | None = None):
         """Render the current Gaussians into ``camera``.
@@ -203,16 +202,16 @@ class StageB:
         Returns ``(out, opacities, scales)``: the :class:`Raster3DGSOutput` (``out.color`` (H,W,3))
         and the activated (N,) opacities and (N,3) scales used (for the regularisers).
         """
-        s = self.store
         if degree is None:
             degree = self.sh_degree(self.iteration)
         viewmat = camera.viewmat(self.device)
         K = camera.K_tensor(self.device)
-        op = torch.sigmoid(s["g.opacity_raw"])
-        scales = torch.exp(s["g.log_scales"])
-        proj = project_gaussians(s["g.means"], s["g.quats"], scales, op, viewmat, K, camera.width, camera.height,
+        # the store's leaves through the one activation (sigmoid opacity in this stage)
+        g = GaussianSet.from_tensors(self.store.prefix("g"), opacity_activation="sigmoid").activated()
+        op, scales = g.opacities, g.scales
+        proj = project_gaussians(g.means, g.quats, scales, op, viewmat, K, camera.width, camera.height,
                                  mip=MIP, backend=self.cfg.backend)
-        colours = self._colours(s["g.means"], camera_position(viewmat), degree)
+        colours = self._colours(g, camera_position(viewmat), degree)
         out = rasterize_3dgs(proj.means2d, proj.conics, proj.opacities, colours, proj.depths, proj.radii, proj.valid,
                              camera.width, camera.height, background=self.background, backend=self.cfg.backend)
         return out, op, scales
