@@ -14,8 +14,11 @@ Surfel row (``a_g0..a_g2``, then the colour block)::
 Gaussian row::
 
     a_g0 = (p.xyz, sigma)        centre, activated peak opacity
-    a_g1 = (S_xx, S_xy, S_xz, S_yy)   world covariance S = R diag(s)^2 R^T
-    a_g2 = (S_yz, S_zz, 0, 0)
+    a_g1 = q / |q|               unit quaternion (w, x, y, z)
+    a_g2 = (s.xyz, 0)            activated scales exp(log_scales)
+
+(the vertex stage forms the covariance R diag(s)^2 R^T: a quaternion and scales keep their
+precision as half floats in the web format, a covariance of a small Gaussian would not).
 
 Colour block (both kinds): SH channel-major, ``n_sh_vec4 = ceil((D+1)^2 / 4)`` vec4s per
 channel (``a_c0..``: r coefficients 0-3, 4-7, ..., then g, then b; zero padded), then for
@@ -116,15 +119,11 @@ def pack_surfels(surfels: SurfelSet) -> PackedSet:
 
 
 def pack_gaussians(gaussians: GaussianSet) -> PackedSet:
-    """Gaussian rows (module doc): world covariance R diag(s^2) R^T and the activated opacity."""
+    """Gaussian rows (module doc): unit quaternion, activated scales and opacity."""
     with torch.no_grad():
         g = gaussians.detach().to("cpu", torch.float32)
         n = len(g)
-        R = g.rotmats()
-        M = R * g.scales()[:, None, :]
-        S = M @ M.transpose(1, 2)
         z = torch.zeros(n, 1)
-        cov = torch.stack([S[:, 0, 0], S[:, 0, 1], S[:, 0, 2], S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]], 1)
-        geom = torch.cat([g.means, g.opacities()[:, None], cov, z, z], 1).numpy()
+        geom = torch.cat([g.means, g.opacities()[:, None], g.rotations(), g.scales(), z], 1).numpy()
         data = np.ascontiguousarray(np.concatenate([geom, _colour_block(g)], 1), dtype=np.float32)
     return PackedSet(data=data, sh_degree=g.sh_degree, sb_lobes=g.sb_lobes)

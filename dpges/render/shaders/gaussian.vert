@@ -3,8 +3,8 @@
 // 1[d_i < d_cull]). EWA projection with the frustum clamp, the 0.1 mip filter and its opacity
 // compensation: dpges/kernels/projection.py, project_gaussians.
 in vec4 a_g0;  // p.xyz, sigma
-in vec4 a_g1;  // S_xx, S_xy, S_xz, S_yy
-in vec4 a_g2;  // S_yz, S_zz
+in vec4 a_g1;  // unit quaternion (w, x, y, z)
+in vec4 a_g2;  // scales s.xyz
 
 flat out vec3 v_col;
 flat out vec3 v_conic;   // inverse of (Sigma2D + mip I): (a, b, c)
@@ -36,12 +36,15 @@ void main() {
     vec3 j1 = vec3(0.0, fy / z, -fy * ty / (z * z));
     vec3 t0 = j0 * rc;  // row vector j0 times Rc
     vec3 t1 = j1 * rc;
-    mat3 S = mat3(a_g1.x, a_g1.y, a_g1.z,
-                  a_g1.y, a_g1.w, a_g2.x,
-                  a_g1.z, a_g2.x, a_g2.y);
-    vec3 s0 = S * t0;
-    vec3 s1 = S * t1;
-    float a = dot(t0, s0), b = dot(t0, s1), c = dot(t1, s1);
+    // Sigma2D = T R diag(s)^2 R^T T^T: with u_i = (R^T t_i) * s, a = u0.u0, b = u0.u1, c = u1.u1
+    vec4 q = a_g1;
+    float qw = q.x, qx = q.y, qy = q.z, qz = q.w;
+    mat3 R = mat3(1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy + qw * qz), 2.0 * (qx * qz - qw * qy),
+                  2.0 * (qx * qy - qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz + qw * qx),
+                  2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy));
+    vec3 u0 = (t0 * R) * a_g2.xyz;
+    vec3 u1 = (t1 * R) * a_g2.xyz;
+    float a = dot(u0, u0), b = dot(u0, u1), c = dot(u1, u1);
     float det0 = a * c - b * b;
     a += DP_MIP_FILTER;
     c += DP_MIP_FILTER;
