@@ -11,14 +11,15 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras=""
+sys_args=()
 for arg in "$@"; do
   case "$arg" in
-    --test) extras="[test]" ;;
+    --test) extras="[test]"; sys_args=(--test) ;;
     *) echo "usage: $0 [--test]" >&2; exit 2 ;;
   esac
 done
 
-bash scripts/install_system_deps.sh
+bash scripts/install_system_deps.sh "${sys_args[@]}"
 
 venv="${DPGES_VENV:-.venv}"
 py="${PYTHON:-python3}"

@@ -2,9 +2,19 @@
 # System packages dpges needs on Debian/Ubuntu:
 #   libegl1 libgl1   headless OpenGL through Mesa (EGL), for `dpges synth` and the renderer
 #   g++              compiles the C++ kernels on first use (torch.utils.cpp_extension)
+#   xvfb             a virtual X display: `xvfb-run dpges view ...` without a screen, and the viewer's tests
+#   xauth            needed by xvfb-run
+# With --test, also what the test suite uses:
+#   glslang-tools    Khronos' GLSL compiler: checks the shaders as GL 3.3 and GLSL ES 3.00 (WebGL2)
 # As root this installs them with apt-get; otherwise it prints the command to run.
 set -euo pipefail
-pkgs=(libegl1 libgl1 g++)
+pkgs=(libegl1 libgl1 g++ xvfb xauth)
+for arg in "$@"; do
+  case "$arg" in
+    --test) pkgs+=(glslang-tools) ;;
+    *) echo "usage: $0 [--test]" >&2; exit 2 ;;
+  esac
+done
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

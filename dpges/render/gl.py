@@ -132,6 +132,7 @@ class GLRenderer:
         self._targets: _Targets | None = None
         self._empty_vao = {}
         self._queries = None
+        self._pending: list = []  # deferred query sets not read yet, oldest first
         self.timing: FrameTiming | None = None
 
     # ---- set-up -----------------------------------------------------------------------------
@@ -220,7 +221,10 @@ class GLRenderer:
         num_layers, rim_weight: override the settings (K = 1 and w = 255 is GES's renderer).
         mode: one of :data:`VIEW_MODES`; layer: 0-based layer for the ``layer``/``depth`` modes.
         background: linear RGB (default: the settings', else black).
-        timing: measure each pass with GL_TIME_ELAPSED queries into :attr:`timing`.
+        timing: measure each pass with GL_TIME_ELAPSED queries into :attr:`timing`: ``True`` reads
+            them at once (this frame's times; the CPU waits for the GPU), ``"deferred"`` reads
+            the queries of the frame drawn two frames earlier (no stall: what a viewer wants;
+            :attr:`timing` is None for the first two frames).
         """
         mgl, ctx = self.mgl, self.ctx
         K = int(num_layers or self.settings.num_layers)
@@ -234,7 +238,10 @@ class GLRenderer:
         tg = self.targets(camera.width, camera.height)
         near, far = self.depth_range(camera)
         depth_map = (math.log(near), 1.0 / math.log(far / near))
-        queries = self._timer_queries() if timing else None
+        centre, radius = self._bounds
+        dist = float(np.linalg.norm(np.asarray(camera.center) - centre))
+        shown_depth = (max(near, dist - radius), max(dist + radius, near * 2.0))  # the depth view's range
+        queries = self._timer_queries(deferred=timing == "deferred") if timing else None
         if timing and queries is None:
             self.timing = FrameTiming(None, None, None, None)
 
@@ -315,13 +322,14 @@ class GLRenderer:
                 self._set(prog, name, i)
             self._set(prog, "u_mode", _DISPLAY_MODE[mode])
             self._set(prog, "u_bg", bg)
-            self._set(prog, "u_depth_range", (float(near), float(far)))
+            self._set(prog, "u_depth_range", shown_depth)
             ctx.disable(mgl.DEPTH_TEST)
             if screen is None:
                 self._set(prog, "u_flip", 0)
                 tg.final.use()
             else:
                 self._set(prog, "u_flip", 1)
+                screen.viewport = (0, 0, camera.width, camera.height)
                 screen.use()
             vao.render(mgl.TRIANGLES, vertices=3)
 
@@ -330,15 +338,32 @@ class GLRenderer:
         timed(2, gaussians)
         timed(3, display)
         if queries is not None:
-            self.timing = FrameTiming(*[q.elapsed / 1e6 for q in queries])
+            if timing == "deferred":
+                self._pending.append(queries)
+                self.timing = (FrameTiming(*[q.elapsed / 1e6 for q in self._pending.pop(0)])
+                               if len(self._pending) > 2 else None)
+            else:
+                self.timing = FrameTiming(*[q.elapsed / 1e6 for q in queries])
 
-    def _timer_queries(self):
+    @property
+    def has_timer_queries(self) -> bool:
+        """Whether the driver offers GL_TIME_ELAPSED queries."""
+        return self._timer_queries() is not None
+
+    def _timer_queries(self, deferred: bool = False):
+        """Four GL_TIME_ELAPSED queries (one per pass); a ring of three sets when deferred."""
         if self._queries is None:
             try:
-                self._queries = [self.ctx.query(time=True) for _ in range(4)]
+                self._queries = [[self.ctx.query(time=True) for _ in range(4)] for _ in range(3)]
             except Exception:
                 self._queries = []
-        return self._queries or None
+        if not self._queries:
+            return None
+        if not deferred:
+            self._pending.clear()
+            return self._queries[0]
+        busy = [id(p) for p in self._pending]
+        return next(q for q in self._queries if id(q) not in busy)
 
     def read(self) -> np.ndarray:
         """(H, W, 3) float32 linear RGB of the last :meth:`draw` into the offscreen target
