@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "render": ("dpges.render.offline", "RenderConfig", "run_render", "render a model to images or a video"),
     "view": ("dpges.render.view", "ViewConfig", "run_view", "open the real-time OpenGL viewer on a model"),
     "serve": ("dpges.cli.pending", "ServeConfig", "run_pending", "serve the WebGL2 viewer for a model"),
+    "export-web": ("dpges.web.export", "ExportWebConfig", "run_export_web",
+                   "write a static browser-viewer site for a model (compact web format)"),
     "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (fps, kernels, train-lego)"),
     "fetch-weights": ("dpges.eval.lpips_weights", "FetchWeightsConfig", "run_fetch_weights",
                       "fetch LPIPS backbone weights (AlexNet, VGG16) into the cache"),

@@ -80,6 +80,23 @@ def create_context(require: int = 330):
             "libgl1-mesa-dri` (Debian/Ubuntu), or run on a machine with a GPU driver") from None
 
 
+def bounding_sphere(surfels: PackedSet, gaussians: PackedSet) -> tuple[np.ndarray, float]:
+    """Centre and radius enclosing every primitive centre plus 4x its largest extent (packed rows:
+    surfel tangent axes, Gaussian scales), for the depth key's far plane."""
+    pts = [p.data[:, :3] for p in (surfels, gaussians) if p.count]
+    if not pts:
+        return np.zeros(3), 1.0
+    pts = np.concatenate(pts, 0).astype(np.float64)
+    lo, hi = pts.min(0), pts.max(0)
+    reach = 0.0
+    if surfels.count:
+        reach = max(reach, float(np.linalg.norm(surfels.data[:, 4:7], axis=1).max()),
+                    float(np.linalg.norm(surfels.data[:, 8:11], axis=1).max()))
+    if gaussians.count:
+        reach = max(reach, float(np.abs(gaussians.data[:, 8:11]).max()))
+    return 0.5 * (lo + hi), float(np.linalg.norm(hi - lo) * 0.5 + 4.0 * reach)
+
+
 class _Targets:
     """Render targets of one image size."""
 
@@ -115,39 +132,28 @@ class GLRenderer:
         ctx: a moderngl context (default: a new headless EGL one).
     """
 
-    def __init__(self, model: Model, settings: RenderSettings | None = None, ctx=None):
+    def __init__(self, model: Model | None, settings: RenderSettings | None = None, ctx=None, *,
+                 packed: tuple[PackedSet, PackedSet] | None = None):
         import moderngl
 
         self.mgl = moderngl
-        self.settings = (settings or model.settings or RenderSettings()).validate()
+        if packed is None:
+            packed = (pack_surfels(model.surfels), pack_gaussians(model.gaussians))
+        self.settings = (settings or (model.settings if model is not None else None) or RenderSettings()).validate()
         self.ctx = ctx if ctx is not None else create_context()
-        self.surfels: PackedSet = pack_surfels(model.surfels)
-        self.gaussians: PackedSet = pack_gaussians(model.gaussians)
-        self._bounds = self._bounding_sphere(model)
-        self._max_eps = float(model.surfels.eps.max()) if len(model.surfels) else 0.0
+        self.surfels, self.gaussians = packed
+        self._bounds = bounding_sphere(self.surfels, self.gaussians)
+        self._max_eps = float(self.surfels.data[:, 3].max()) if self.surfels.count else 0.0
         self._buffers = {name: self.ctx.buffer(p.data.tobytes() if p.count else b"\0" * 16)
                          for name, p in (("surfels", self.surfels), ("gaussians", self.gaussians))}
         self._programs: dict = {}
         self._vaos: dict = {}
         self._targets: _Targets | None = None
-        self._empty_vao = {}
         self._queries = None
         self._pending: list = []  # deferred query sets not read yet, oldest first
         self.timing: FrameTiming | None = None
 
     # ---- set-up -----------------------------------------------------------------------------
-    @staticmethod
-    def _bounding_sphere(model: Model) -> tuple[np.ndarray, float]:
-        pts = [model.surfels.means.detach().cpu().numpy(), model.gaussians.means.detach().cpu().numpy()]
-        pts = np.concatenate([p for p in pts if len(p)], 0) if any(len(p) for p in pts) else np.zeros((1, 3))
-        lo, hi = pts.min(0), pts.max(0)
-        centre = 0.5 * (lo + hi)
-        reach = 0.0
-        for s in (model.surfels, model.gaussians):
-            if len(s):
-                reach = max(reach, float(s.scales().max()) * 4.0)
-        return centre, float(np.linalg.norm(hi - lo) * 0.5 + reach)
-
     def _constants(self) -> dict[str, float]:
         s = self.settings
         return {"DP_CUTOFF": s.cutoff, "DP_MIP_FILTER": s.mip, "DP_FRUSTUM_CLAMP": s.clamp}
