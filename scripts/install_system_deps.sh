@@ -6,12 +6,14 @@
 #   xauth            needed by xvfb-run
 # With --test, also what the test suite uses:
 #   glslang-tools    Khronos' GLSL compiler: checks the shaders as GL 3.3 and GLSL ES 3.00 (WebGL2)
+#   chromium         the browser viewer's tests (WebGL2 on SwiftShader, driven by Playwright with
+#                    this executable: no browser is ever downloaded)
 # As root this installs them with apt-get; otherwise it prints the command to run.
 set -euo pipefail
 pkgs=(libegl1 libgl1 g++ xvfb xauth)
 for arg in "$@"; do
   case "$arg" in
-    --test) pkgs+=(glslang-tools) ;;
+    --test) pkgs+=(glslang-tools chromium) ;;
     *) echo "usage: $0 [--test]" >&2; exit 2 ;;
   esac
 done

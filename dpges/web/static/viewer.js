@@ -126,6 +126,9 @@ function homeCamera() {
   return ViewCamera.around(sph.centre, sph.radius, h.up || [0, 0, 1]);
 }
 
+/** Reset (R) returns to the model's start view, whatever view the page was opened with. */
+function setHome() { if (view) view.home = homeCamera().home; }
+
 function load(source) {
   if (worker) worker.terminate();
   $("error").classList.remove("show");
@@ -146,7 +149,7 @@ function load(source) {
       state.expected = {surfels: m.surfels.count, gaussians: m.gaussians.count};
       renderer.setModel(m);
       const fromHash = ViewCamera.fromHash(location.hash);
-      if (fromHash) { view = fromHash; state.userMoved = true; }
+      if (fromHash) { view = fromHash; state.userMoved = true; if (m.bounds) setHome(); }
       else if (m.bounds) view = homeCamera();
       if (m.surfels.count === 0) surfelsArrived();
       dirty = true;
@@ -162,7 +165,7 @@ function load(source) {
       state.doneMs = performance.now() - state.t0;
       $("progress").style.display = "none";
       if (!state.userMoved && state.header.bounds == null) view = homeCamera();  // PLY: bounds known now
-      if (view) view.home = {eye: [...view.eye], target: [...view.target], up: [...view.up], fov: view.fov};
+      else setHome();
       surfelsArrived();
       dirty = true;
       render();
@@ -298,7 +301,12 @@ window.dpges = {
                  doneMs: state.doneMs, info: renderer ? renderer.info() : null, lastMs: state.lastMs}),
   /** Render with an exact OpenCV camera {R (9, row-major), t, fx, fy, cx, cy, width, height}. */
   setCamera(cam) { state.exactCamera = cam; render(); updateStats(); },
-  setView(hash) { view = ViewCamera.fromHash(hash); state.exactCamera = null; render(); updateStats(); return view.toHash(); },
+  setView(hash) {
+    const home = view ? view.home : null;
+    view = ViewCamera.fromHash(hash);
+    if (home) view.home = home;
+    state.exactCamera = null; render(); updateStats(); return view.toHash();
+  },
   press(key) { press(key); render(); updateStats(); },
   render: () => render(),
   /** The canvas as base64 RGBA, rows top to bottom. */
