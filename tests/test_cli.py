@@ -36,11 +36,6 @@ def test_top_level_help_lists_commands():
         assert name in out
 
 
-def test_pending_command_says_it_is_pending(capsys):
-    assert main(["serve", "some/model.ply"]) == 2
-    assert "not implemented yet" in capsys.readouterr().err
-
-
 @dataclass
 class _Cfg:
     """Example config."""

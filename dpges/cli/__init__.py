@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "eval": ("dpges.eval.evaluate", "EvalConfig", "run_eval", "evaluate a trained model on its test views"),
     "render": ("dpges.render.offline", "RenderConfig", "run_render", "render a model to images or a video"),
     "view": ("dpges.render.view", "ViewConfig", "run_view", "open the real-time OpenGL viewer on a model"),
-    "serve": ("dpges.cli.pending", "ServeConfig", "run_pending", "serve the WebGL2 viewer for a model"),
+    "serve": ("dpges.web.serve", "ServeConfig", "run_serve", "serve the WebGL2 browser viewer for a model"),
     "export-web": ("dpges.web.export", "ExportWebConfig", "run_export_web",
                    "write a static browser-viewer site for a model (compact web format)"),
     "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (fps, kernels, train-lego)"),
