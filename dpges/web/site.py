@@ -41,10 +41,12 @@ class SiteFile:
 
     path: Path | None = None
     data: bytes | None = None
+    name: str = ""
+    """URL name of an in-memory file (its suffix gives the content type; default JSON)."""
 
     @property
     def content_type(self) -> str:
-        suffix = self.path.suffix.lower() if self.path is not None else ".json"
+        suffix = self.path.suffix.lower() if self.path is not None else (Path(self.name).suffix.lower() or ".json")
         return CONTENT_TYPES.get(suffix, "application/octet-stream")
 
     def size(self) -> int:
@@ -76,12 +78,12 @@ def site_files(model: Path | None, model_name: str | None = None) -> dict[str, S
     shader_names = sorted({f for vs, fs in PROGRAMS.values() for f in (*vs, *fs)})
     for name in shader_names:
         files[f"shaders/{name}"] = SiteFile(path=SHADER_DIR / name)
-    files["programs.json"] = SiteFile(data=programs_json())
+    files["programs.json"] = SiteFile(data=programs_json(), name="programs.json")
     if model is not None:
         model = Path(model)
         name = model_name or model.name
         files[name] = SiteFile(path=model)
-        files["viewer-config.json"] = SiteFile(data=json.dumps({"url": name}).encode())
+        files["viewer-config.json"] = SiteFile(data=json.dumps({"url": name}).encode(), name="viewer-config.json")
     else:
-        files["viewer-config.json"] = SiteFile(data=b"{}")
+        files["viewer-config.json"] = SiteFile(data=b"{}", name="viewer-config.json")
     return files
