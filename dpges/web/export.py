@@ -67,7 +67,7 @@ def export_web(cfg: ExportWebConfig) -> dict:
     from dpges.render.model import open_model
     from dpges.scene.pack import pack_gaussians, pack_surfels
 
-    from .format import quantise, write_dpweb
+    from .format import write_dpweb
     from .site import site_files
 
     cfg.validate()
@@ -89,30 +89,35 @@ def export_web(cfg: ExportWebConfig) -> dict:
     result = {"out": str(out), "dpweb_bytes": model_path.stat().st_size, "ply_bytes": opened.path.stat().st_size,
               "n_surfels": ps.count, "n_gaussians": pg.count}
     if cfg.verify:
-        result["psnr"] = verify_quantisation(opened, ps, pg, bounds, cams)
+        result["psnr"] = verify_quantisation(opened, ps, pg, model_path, bounds, cams)
     return result
 
 
-def verify_quantisation(opened, ps, pg, bounds, cams, size: int = 256) -> float:
-    """Min PSNR over 4 views between the GL renders of the full-precision and quantised rows."""
+def verify_quantisation(opened, ps, pg, written: Path, bounds, cams, size: int = 256) -> float:
+    """Min PSNR over 4 views between the GL renders of the full-precision rows and of the rows
+    read back from the written file (so a layout error shows up as well as the rounding)."""
     from dpges.render.gl import GLRenderer, create_context
     from dpges.render.offline import model_orbit
 
-    from .format import quantise
+    from .format import read_dpweb
 
+    _, s2, g2 = read_dpweb(written)
     views = [c.resized(size, size * c.height // max(c.width, 1) or size) for c in cams[:4]] or model_orbit(
         bounds[0], bounds[1], 4, size, size)
     ctx = create_context()
     full = GLRenderer(None, opened.settings, ctx=ctx, packed=(ps, pg))
-    web = GLRenderer(None, opened.settings, ctx=ctx, packed=(quantise(ps), quantise(pg)))
+    web = GLRenderer(None, opened.settings, ctx=ctx, packed=(s2, g2))
     worst = math.inf
-    for cam in views:
-        a = np.clip(full.render(cam), 0, 1)
-        b = np.clip(web.render(cam), 0, 1)
-        mse = float(((a - b) ** 2).mean())
-        worst = min(worst, 100.0 if mse == 0 else -10 * math.log10(mse))
-    full.release()
-    web.release()
+    try:
+        for cam in views:
+            a = np.clip(full.render(cam), 0, 1)
+            b = np.clip(web.render(cam), 0, 1)
+            mse = float(((a - b) ** 2).mean())
+            worst = min(worst, 100.0 if mse == 0 else -10 * math.log10(mse))
+    finally:
+        full.release()
+        web.release()
+        ctx.release()
     return worst
 
 

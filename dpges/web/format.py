@@ -5,8 +5,8 @@ Layout (little endian)::
 
     b"DPWEB001"                       8 bytes magic
     u32 n                             length of the header
-    header                            n bytes of UTF-8 JSON, space-padded so data starts at a
-                                      multiple of 16
+    header                            n bytes of UTF-8 JSON, space-padded so the data starts at
+                                      byte 12 + n, a multiple of 16; block offsets count from there
     blocks                            the surfel block(s), then the Gaussian chunks, each
                                       16-byte aligned: count x vec4 float32 (attribute a_g0:
                                       position + eps / opacity), then count x (vec4s - 1) x
@@ -19,11 +19,12 @@ Header: ``{"format": "dpweb", "version": 1, "settings": {...render settings...},
 "gaussians": {... same ...}}``; ``cameras`` holds up to 8 of the run's training cameras
 (``R`` row-major world->camera, ``t``, ``fx``, ``fy``, ``cx``, ``cy``, ``width``, ``height``).
 
-Quantisation (measured: ``tests/test_web_format.py``, the closing notes): positions and the
-eps/opacity column stay float32 (a half float would move a point by ~1e-3 of the scene
-size); tangent axes, quaternions, scales, SH coefficients and lobe parameters become float16
-(relative error <= 2^-11; the rows were built so that none of them needs a range half floats
-lack: scales, not covariances). WebGL2 reads float16 attributes natively (gl.HALF_FLOAT): the
+Quantisation (measured in ``tests/test_web_format.py``): positions and the eps/opacity column
+stay float32 (a half float would move a point by ~1e-3 of the scene size); tangent axes,
+quaternions, scales, SH coefficients and lobe parameters become float16 (relative error <=
+2^-11 for magnitudes from 6.1e-5 to 65504, absolute error <= 3e-8 below; the rows were built
+so that none needs the range half floats lack: scales, not covariances). A value beyond 65504
+(e.g. a lobe exponent 4 exp(b~) with b~ > 9.6) is refused rather than written as inf. WebGL2 reads float16 attributes natively (gl.HALF_FLOAT): the
 viewer uploads the blocks as they arrive, without converting them.
 """
 
@@ -56,7 +57,13 @@ def _align(n: int, a: int = 16) -> int:
 def _block_bytes(packed: PackedSet, rows: slice) -> bytes:
     d = packed.data[rows]
     first = np.ascontiguousarray(d[:, :4], dtype="<f4").tobytes()
-    rest = np.ascontiguousarray(d[:, 4:], dtype="<f2").tobytes()
+    with np.errstate(over="ignore"):
+        half = np.ascontiguousarray(d[:, 4:], dtype="<f2")
+    if not np.isfinite(half).all():
+        r, c = np.argwhere(~np.isfinite(half))[0]
+        raise SceneError(f"row {rows.start + r}: packed value {d[r, 4 + c]:g} (column {4 + c}) is beyond the half-float "
+                         "range of the web format (|x| <= 65504)")
+    rest = half.tobytes()
     body = first + rest
     return body + b"\0" * (_align(len(body)) - len(body))
 
@@ -82,24 +89,19 @@ def write_dpweb(path: Path, surfels: PackedSet, gaussians: PackedSet, settings: 
               "up": None if up is None else [float(c) for c in up],
               "cameras": [_camera_json(c) for c in (cameras or [])[:8]]}
     sets = {"surfels": (surfels, max(surfels.count, 1)), "gaussians": (gaussians, chunk)}
-    # two passes: the header holds every block's offset, which depends on the header's length
-    for _ in range(2):
-        offset = header.get("_data_start", 0)
-        blocks = []
-        for name, (p, step) in sets.items():
-            entries = []
-            for start in range(0, p.count, step):
-                n = min(step, p.count - start)
-                entries.append({"offset": offset, "count": n})
-                blocks.append((p, slice(start, start + n)))
-                offset += _align(n * 16 + n * (p.vec4s - 1) * 8)  # float32 a_g0, float16 the rest
-            header[name] = {"count": p.count, "sh_degree": p.sh_degree, "sb_lobes": p.sb_lobes, "vec4s": p.vec4s,
-                            "blocks": entries}
-        text = json.dumps({k: v for k, v in header.items() if k != "_data_start"}).encode()
-        start = _align(len(MAGIC) + 4 + len(text))
-        if header.get("_data_start") == start:
-            break
-        header["_data_start"] = start
+    offset = 0  # relative to the data start, so the header's own length does not move them
+    blocks = []
+    for name, (p, step) in sets.items():
+        entries = []
+        for start in range(0, p.count, step):
+            n = min(step, p.count - start)
+            entries.append({"offset": offset, "count": n})
+            blocks.append((p, slice(start, start + n)))
+            offset += _align(n * 16 + n * (p.vec4s - 1) * 8)  # float32 a_g0, float16 the rest
+        header[name] = {"count": p.count, "sh_degree": p.sh_degree, "sb_lobes": p.sb_lobes, "vec4s": p.vec4s,
+                        "blocks": entries}
+    text = json.dumps(header).encode()
+    start = _align(len(MAGIC) + 4 + len(text))
     text = text + b" " * (start - len(MAGIC) - 4 - len(text))
     with atomic_open(path) as f:
         f.write(MAGIC + struct.pack("<I", len(text)) + text)
@@ -124,7 +126,7 @@ def read_dpweb(path: Path) -> tuple[dict, PackedSet, PackedSet]:
         v = h["vec4s"]
         rows = []
         for b in h["blocks"]:
-            o, c = b["offset"], b["count"]
+            o, c = 12 + n + b["offset"], b["count"]
             if o + c * 16 + c * (v - 1) * 8 > len(raw):
                 raise SceneError(f"{path}: truncated ({name} block at byte {o} runs past the end)")
             first = np.frombuffer(raw, "<f4", c * 4, o).reshape(c, 4)

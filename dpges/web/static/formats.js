@@ -70,6 +70,7 @@ export class DpwebParser {
       const all = this.q.peek(12 + n);
       if (!all) return;
       this.q.take(12 + n);
+      this.dataStart = 12 + n;  // block offsets count from here
       let h;
       try { h = JSON.parse(new TextDecoder().decode(all.subarray(12))); }
       catch (e) { throw new FormatError(`unreadable header: ${e.message}`); }
@@ -85,7 +86,7 @@ export class DpwebParser {
     }
     while (this.blocks.length) {
       const b = this.blocks[0];
-      const gap = b.offset - this.q.consumed;
+      const gap = this.dataStart + b.offset - this.q.consumed;
       if (gap < 0) throw new FormatError("overlapping blocks");
       if (gap > 0 && !this.q.take(gap)) return;
       const nA = b.count * 16, nB = b.count * (b.vec4s - 1) * 8;
