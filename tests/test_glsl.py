@@ -15,7 +15,7 @@ VALIDATOR = shutil.which("glslangValidator")
 
 # (layers K, SH vec4s per channel, SB lobes): SB with SH degree 0, SH degrees 0-1 / 2 / 3,
 # SB over SH degree 2, every K
-VARIANTS = [(1, 1, 0), (2, 1, 2), (3, 1, 2), (4, 4, 0), (3, 3, 0), (2, 3, 2), (4, 1, 4)]
+VARIANTS = [(1, 1, 0), (2, 1, 2), (3, 1, 2), (4, 4, 0), (3, 3, 0), (2, 3, 2), (4, 1, 4)]  # every MAX_LOBES layout
 
 
 @pytest.mark.skipif(VALIDATOR is None, reason="glslangValidator not installed (apt-get install glslang-tools)")
@@ -35,3 +35,18 @@ def test_programs_compile_for_both_targets(tmp_path, target, program):
 def test_unknown_target_is_refused():
     with pytest.raises(ValueError, match="es300"):
         program_source("peel", "gl460")
+
+
+def test_every_supported_lobe_is_evaluated():
+    """colour.glsl evaluates exactly pack.MAX_LOBES lobes per SH layout (no lobe dropped silently)."""
+    import math
+
+    from dpges.render.glsl import shader_file
+    from dpges.scene.pack import MAX_LOBES
+
+    src = shader_file("colour.glsl")
+    for deg, lobes in MAX_LOBES.items():
+        nv = math.ceil((deg + 1) ** 2 / 4)
+        block = src.split(f"DP_SH_VEC4 == {nv}\n")[-1] if lobes else ""
+        for k in range(lobes):
+            assert f"DP_LOBE(a_c{3 * nv + 2 * k}, a_c{3 * nv + 2 * k + 1})" in block, (deg, k)

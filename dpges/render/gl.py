@@ -98,24 +98,33 @@ def bounding_sphere(surfels: PackedSet, gaussians: PackedSet) -> tuple[np.ndarra
 
 
 class _Targets:
-    """Render targets of one image size."""
+    """Render targets of one image size; layer k's textures are made when a frame first uses it
+    (a layer costs 24 bytes a pixel)."""
 
     def __init__(self, ctx, width: int, height: int):
         size = (width, height)
-        self.size = size
+        self.ctx, self.size = ctx, size
         self.depth = ctx.depth_texture(size)
-        self.col = [ctx.texture(size, 4, dtype="f2") for _ in range(4)]
-        self.key = [ctx.texture(size, 4, dtype="f4") for _ in range(4)]
+        self.col: list = []
+        self.key: list = []
+        self.peel: list = []
         self.acc = ctx.texture(size, 4, dtype="f4")
         self.dt = ctx.texture(size, 4, dtype="f4")
         self.dt2 = ctx.texture(size, 4, dtype="f4")
         self.out = ctx.texture(size, 4, dtype="f4")
-        for t in (*self.col, *self.key, self.acc, self.dt, self.dt2, self.out):
+        for t in (self.acc, self.dt, self.dt2, self.out):
             t.filter = (0x2600, 0x2600)  # GL_NEAREST: every read is a texelFetch anyway
-        self.peel = [ctx.framebuffer([self.col[k], self.key[k]], self.depth) for k in range(4)]
         self.blend = ctx.framebuffer([self.acc, self.dt, self.dt2], self.depth)
         self.gauss = ctx.framebuffer([self.acc], self.depth)
         self.final = ctx.framebuffer([self.out])
+
+    def layers(self, K: int) -> None:
+        while len(self.col) < K:
+            col, key = self.ctx.texture(self.size, 4, dtype="f2"), self.ctx.texture(self.size, 4, dtype="f4")
+            col.filter = key.filter = (0x2600, 0x2600)
+            self.col.append(col)
+            self.key.append(key)
+            self.peel.append(self.ctx.framebuffer([col, key], self.depth))
 
     def release(self) -> None:
         for obj in (*self.peel, self.blend, self.gauss, self.final, self.depth, *self.col, *self.key, self.acc,
@@ -160,8 +169,9 @@ class GLRenderer:
 
     def _program(self, name: str, num_layers: int):
         packed = self.gaussians if name == "gaussian" else self.surfels
-        defines = {"DP_NUM_LAYERS": num_layers, "DP_SH_VEC4": packed.n_sh_vec4, "DP_SB_LOBES": packed.sb_lobes,
-                   "DP_NCOL": packed.vec4s - 3}
+        defines = {"DP_SH_VEC4": packed.n_sh_vec4, "DP_SB_LOBES": packed.sb_lobes, "DP_NCOL": packed.vec4s - 3}
+        if name != "peel":  # the peel program is the same for every K
+            defines["DP_NUM_LAYERS"] = num_layers
         key = (name, tuple(sorted(defines.items())))
         if key not in self._programs:
             vs, fs = program_source(name, "gl330", defines, self._constants())
@@ -220,7 +230,8 @@ class GLRenderer:
 
     # ---- one frame ----------------------------------------------------------------------------
     def draw(self, camera, *, num_layers: int | None = None, rim_weight: float | None = None,
-             mode: str = "all", layer: int = 0, background=None, screen=None, timing: bool = False) -> None:
+             mode: str = "all", layer: int = 0, background=None, screen=None,
+             timing: bool | Literal["deferred"] = False) -> None:
         """Render one frame; the image stays on the GPU (:meth:`read`) or goes to ``screen``
         (a moderngl framebuffer, e.g. ``ctx.screen`` of a window: drawn with row 0 at the top).
 
@@ -242,6 +253,7 @@ class GLRenderer:
         bg = tuple(float(c) for c in (background if background is not None else
                                        (self.settings.background or (0.0, 0.0, 0.0))))
         tg = self.targets(camera.width, camera.height)
+        tg.layers(K)
         near, far = self.depth_range(camera)
         depth_map = (math.log(near), 1.0 / math.log(far / near))
         centre, radius = self._bounds
@@ -353,8 +365,10 @@ class GLRenderer:
 
     @property
     def has_timer_queries(self) -> bool:
-        """Whether the driver offers GL_TIME_ELAPSED queries."""
-        return self._timer_queries() is not None
+        """Whether the driver offers GL_TIME_ELAPSED queries (creates them on first use)."""
+        if self._queries is None:
+            self._timer_queries(deferred=True)
+        return bool(self._queries)
 
     def _timer_queries(self, deferred: bool = False):
         """Four GL_TIME_ELAPSED queries (one per pass); a ring of three sets when deferred."""

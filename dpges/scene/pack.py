@@ -23,7 +23,8 @@ precision as half floats in the web format, a covariance of a small Gaussian wou
 Colour block (both kinds): SH channel-major, ``n_sh_vec4 = ceil((D+1)^2 / 4)`` vec4s per
 channel (``a_c0..``: r coefficients 0-3, 4-7, ..., then g, then b; zero padded), then for
 each spherical-beta lobe k two vec4s ``(mu_k.xyz, e_k)`` and ``(rho_k.rgb, 0)``. WebGL2
-guarantees 16 vertex attributes; :func:`attribute_count` says how many a set needs.
+guarantees 16 vertex attributes; :func:`attribute_count` says how many a set needs and
+:data:`MAX_LOBES` which colour models the shaders draw.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ from dpges.kernels.constants import SB_BETA
 
 from .params import GaussianSet, SceneError, SurfelSet
 
-__all__ = ["PackedSet", "pack_surfels", "pack_gaussians", "attribute_count", "MAX_ATTRIBUTES"]
+__all__ = ["PackedSet", "pack_surfels", "pack_gaussians", "attribute_count", "check_colour_layout", "MAX_ATTRIBUTES",
+           "MAX_LOBES"]
 
 MAX_ATTRIBUTES = 16
 """Vertex attributes every GL 3.3 and WebGL2 implementation offers (the renderer uses no other)."""
@@ -80,14 +82,24 @@ def attribute_count(sh_degree: int, sb_lobes: int) -> int:
     return GEOMETRY_VEC4 + 3 * math.ceil((sh_degree + 1) ** 2 / 4) + 2 * sb_lobes
 
 
+#: The colour layouts the shaders evaluate (``render/shaders/colour.glsl``): SH degree -> most
+#: spherical-beta lobes. Degree 0-1: 4 lobes; degree 2: 2; degree 3: none (16 attributes).
+MAX_LOBES = {0: 4, 1: 4, 2: 2, 3: 0}
+
+
+def check_colour_layout(sh_degree: int, sb_lobes: int, what: str = "set") -> None:
+    """SceneError unless the real-time renderers can draw this colour model."""
+    if sh_degree not in MAX_LOBES or not 0 <= sb_lobes <= MAX_LOBES[sh_degree]:
+        raise SceneError(
+            f"{what}: SH degree {sh_degree} with {sb_lobes} spherical-beta lobes is not drawable by the real-time "
+            f"renderer (it has {MAX_ATTRIBUTES} vertex attributes: at most 4 lobes over SH degree <= 1, "
+            "2 over degree 2, none over degree 3)")
+
+
 def _colour_block(prims) -> np.ndarray:
     n = len(prims)
     deg, lobes = prims.sh_degree, prims.sb_lobes
-    if attribute_count(deg, lobes) > MAX_ATTRIBUTES:
-        raise SceneError(
-            f"{prims._KIND}: SH degree {deg} with {lobes} spherical-beta lobes needs "
-            f"{attribute_count(deg, lobes)} vertex attributes; the real-time renderer has {MAX_ATTRIBUTES} "
-            "(SB models use SH degree 0, SH models degree <= 3)")
+    check_colour_layout(deg, lobes, prims._KIND)
     n_coef = (deg + 1) ** 2
     nv = math.ceil(n_coef / 4)
     sh = prims.sh.detach().to("cpu", torch.float32)

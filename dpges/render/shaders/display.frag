@@ -5,7 +5,7 @@ uniform highp sampler2D u_dt;
 uniform highp sampler2D u_dt2;
 uniform highp sampler2D u_layer_col;
 uniform highp sampler2D u_layer_key;
-uniform int u_mode;       // 0 colour, 1 one peeled layer, 2 transmittance T_K, 3 depth (layer 1), 4 layer count
+uniform int u_mode;       // 0 colour, 1 one peeled layer, 2 transmittance T_K, 3 depth of the chosen layer, 4 layer count
 uniform int u_flip;
 uniform vec3 u_bg;
 uniform vec2 u_depth_range;  // near, far of the depth display

@@ -37,7 +37,7 @@ void main() {
     vec3 t0 = j0 * rc;  // row vector j0 times Rc
     vec3 t1 = j1 * rc;
     // Sigma2D = T R diag(s)^2 R^T T^T: with u_i = (R^T t_i) * s, a = u0.u0, b = u0.u1, c = u1.u1
-    vec4 q = a_g1;
+    vec4 q = normalize(a_g1);  // unit already; renormalised after half-float storage
     float qw = q.x, qx = q.y, qy = q.z, qz = q.w;
     mat3 R = mat3(1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy + qw * qz), 2.0 * (qx * qz - qw * qy),
                   2.0 * (qx * qy - qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz + qw * qx),

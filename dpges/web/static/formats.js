@@ -51,6 +51,24 @@ export class ByteQueue {
 export function shVec4(degree) { return Math.ceil((degree + 1) * (degree + 1) / 4); }
 export function vec4Count(degree, lobes) { return 3 + 3 * shVec4(degree) + 2 * lobes; }
 
+// The colour layouts the shaders draw (dpges/scene/pack.py MAX_LOBES): SH degree -> most lobes.
+const MAX_LOBES = {0: 4, 1: 4, 2: 2, 3: 0};
+
+/** Throw FormatError unless the viewer can draw these settings and colour layouts. */
+export function checkModel(settings, sets) {
+  const k = settings.num_layers;
+  if (!(Number.isInteger(k) && k >= 1 && k <= 4)) throw new FormatError(`render settings: num_layers must be 1..4, got ${k}`);
+  for (const key of ["rim_weight", "near", "cutoff", "clamp"]) {
+    if (!(settings[key] > 0 && Number.isFinite(settings[key]))) throw new FormatError(`render settings: ${key} must be > 0, got ${settings[key]}`);
+  }
+  for (const [name, s] of Object.entries(sets)) {
+    if (!(s.sh_degree in MAX_LOBES) || !(s.sb_lobes >= 0 && s.sb_lobes <= MAX_LOBES[s.sh_degree])) {
+      throw new FormatError(`${name}: SH degree ${s.sh_degree} with ${s.sb_lobes} spherical-beta lobes cannot be drawn (at most 4 lobes over SH degree <= 1, 2 over degree 2, none over 3)`);
+    }
+    if (s.vec4s !== undefined && s.vec4s !== vec4Count(s.sh_degree, s.sb_lobes)) throw new FormatError(`${name}: ${s.vec4s} vec4s per row do not match its colour layout`);
+  }
+}
+
 // ---------------------------------------------------------------------------------------
 // dpweb
 
@@ -75,6 +93,7 @@ export class DpwebParser {
       try { h = JSON.parse(new TextDecoder().decode(all.subarray(12))); }
       catch (e) { throw new FormatError(`unreadable header: ${e.message}`); }
       if (h.format !== "dpweb" || h.version !== 1) throw new FormatError(`unsupported web format ${h.format} v${h.version}`);
+      checkModel(h.settings, {surfels: h.surfels, gaussians: h.gaussians});
       this.header = h;
       for (const set of ["surfels", "gaussians"]) {
         let start = 0;
@@ -164,11 +183,17 @@ export class PlyParser {
     if (missing.length) throw new FormatError(`vertex element lacks ${missing.join(", ")}: not a GES/3DGS splat file`);
     let off = 0;
     const at = {};
-    for (const p of props) { at[p.name] = {off, get: PLY_TYPES[p.type][0]}; off += PLY_TYPES[p.type][1]; }
+    for (const p of props) {
+      at[p.name] = {off, get: PLY_TYPES[p.type][0], f32: PLY_TYPES[p.type][0] === "getFloat32"};
+      off += PLY_TYPES[p.type][1];
+    }
+    const floatCols = props.filter((p) => at[p.name].f32 && p.name !== "kind").map((p) => at[p.name].off);
+    const otherCols = props.filter((p) => !at[p.name].f32 && p.name !== "kind").map((p) => at[p.name]);
     const nRest = props.filter((p) => p.name.startsWith("f_rest_")).length;
     const fileDeg = [0, 9, 24, 45].indexOf(nRest);
     if (fileDeg < 0) throw new FormatError(`${nRest} f_rest properties; expected 0, 9, 24 or 45`);
     const nSb = props.filter((p) => p.name.startsWith("sb_params_")).length;
+    if (nSb % 6) throw new FormatError(`${nSb} sb_params properties is not a multiple of 6 (r, g, b, theta, phi, beta per lobe)`);
     const kFile = nSb / 6;
     const sets = {gaussians: {deg: fileDeg, lobes: kFile}, surfels: {deg: fileDeg, lobes: kFile}};
     let settings = null;
@@ -179,9 +204,13 @@ export class PlyParser {
       if (c.startsWith("dpges render")) settings = {...DEFAULT_SETTINGS, ...parseRenderComment(c)};
     }
     if (!settings) settings = dpges ? {...DEFAULT_SETTINGS} : {...DEFAULT_SETTINGS, num_layers: 1, rim_weight: 255};
+    for (const [name, s] of Object.entries(sets)) {
+      if (s.deg > fileDeg || s.lobes > kFile) throw new FormatError(`header comments give ${name} more SH/SB coefficients than the file holds`);
+    }
+    checkModel(settings, {surfels: {sh_degree: sets.surfels.deg, sb_lobes: sets.surfels.lobes},
+                          gaussians: {sh_degree: sets.gaussians.deg, sb_lobes: sets.gaussians.lobes}});
     const sigmoid = !dpges && names.has("nx") && names.has("ny") && names.has("nz");
-    return {rowBytes: off, at, vertexCount, fileDeg, kFile, sets, settings, sigmoid, hasKind: names.has("kind"),
-            hasScale2: names.has("scale_2")};
+    return {rowBytes: off, at, vertexCount, fileDeg, kFile, sets, settings, sigmoid, floatCols, otherCols};
   }
 
   push(bytes) {
@@ -215,27 +244,55 @@ export class PlyParser {
     }
   }
 
-  _rows(dv, n) {
-    const h = this.header;
-    const G = {rows: []}, S = {rows: []};
-    const v = (i, name) => { const a = h.at[name]; return a ? dv[a.get](i * h.rowBytes + a.off, true) : 0; };
-    for (let i = 0; i < n; i++) {
-      let finite = true;
-      for (const name in h.at) { if (name !== "kind" && !Number.isFinite(v(i, name))) { finite = false; break; } }
-      if (!finite) { this.skipped++; continue; }
-      const opac = v(i, "opacity");
-      const isSurfel = h.hasKind ? v(i, "kind") === 1 : opac >= 1000;
-      (isSurfel ? S : G).rows.push(i);
+  /** Byte offsets of the columns packRow reads, per set, computed once (no name lookups per row). */
+  _columns(set) {
+    const h = this.header, at = h.at;
+    const col = (name) => at[name] || null;
+    const {deg, lobes} = h.sets[set];
+    const m = (h.fileDeg + 1) * (h.fileDeg + 1) - 1;
+    const nCoef = (deg + 1) * (deg + 1), nvSh = shVec4(deg);
+    const sh = [];
+    for (let c = 0; c < 3; c++) {
+      for (let k = 0; k < nvSh * 4; k++) sh.push(k >= nCoef ? null : col(k === 0 ? `f_dc_${c}` : `f_rest_${c * m + k - 1}`));
     }
-    for (const [set, group] of [["surfels", S], ["gaussians", G]]) {
-      if (!group.rows.length) continue;
-      const {deg, lobes} = h.sets[set];
-      const nv = vec4Count(deg, lobes);
-      const a = new Float32Array(group.rows.length * 4);
-      const b = new Float32Array(group.rows.length * (nv - 1) * 4);
-      group.rows.forEach((i, r) => packRow(set, (name) => v(i, name), deg, lobes, h, a, b, r, nv));
-      this.emit({type: "rows", set, start: this.counts[set], count: group.rows.length, half: false, a, b});
-      this.counts[set] += group.rows.length;
+    const sb = [];
+    for (let l = 0; l < lobes; l++) sb.push([0, 1, 2, 3, 4, 5].map((q) => col(`sb_params_${q * h.kFile + l}`)));
+    return {set, deg, lobes, nv: vec4Count(deg, lobes), xyz: ["x", "y", "z"].map(col), opacity: col("opacity"),
+            scale: ["scale_0", "scale_1", "scale_2"].map(col), rot: ["rot_0", "rot_1", "rot_2", "rot_3"].map(col), sh, sb};
+  }
+
+  _rows(dv, n) {
+    const h = this.header, rb = h.rowBytes;
+    if (!this.cols) this.cols = {surfels: this._columns("surfels"), gaussians: this._columns("gaussians")};
+    const read = (base, c) => (c === null ? 0 : c.f32 ? dv.getFloat32(base + c.off, true) : dv[c.get](base + c.off, true));
+    const floats = h.floatCols, kind = h.at.kind, opacity = h.at.opacity;
+    const S = [], G = [];
+    for (let i = 0; i < n; i++) {
+      const base = i * rb;
+      let finite = true;
+      for (let j = 0; j < floats.length; j++) {
+        if (!Number.isFinite(dv.getFloat32(base + floats[j], true))) { finite = false; break; }
+      }
+      if (finite) for (const c of h.otherCols) if (!Number.isFinite(read(base, c))) { finite = false; break; }
+      if (!finite) { this.skipped++; continue; }
+      let isSurfel;
+      if (kind) {
+        const k = read(base, kind);
+        if (k !== 0 && k !== 1) throw new FormatError(`'kind' must be 0 (Gaussian) or 1 (surfel), a row has ${k}`);
+        isSurfel = k === 1;
+      } else isSurfel = read(base, opacity) >= 1000;
+      if (isSurfel && read(base, opacity) < 1000) throw new FormatError("a surfel row (kind 1) has opacity < 1000: negative depth margin");
+      (isSurfel ? S : G).push(base);
+    }
+    if (G.length && !h.at.scale_2) throw new FormatError("vertex element lacks scale_2, which 3D Gaussians need");
+    for (const [set, bases] of [["surfels", S], ["gaussians", G]]) {
+      if (!bases.length) continue;
+      const c = this.cols[set];
+      const a = new Float32Array(bases.length * 4);
+      const b = new Float32Array(bases.length * (c.nv - 1) * 4);
+      bases.forEach((base, r) => packRow(c, (col) => read(base, col), h.sigmoid, a, b, r));
+      this.emit({type: "rows", set, start: this.counts[set], count: bases.length, half: false, a, b});
+      this.counts[set] += bases.length;
     }
   }
 
@@ -247,39 +304,36 @@ export class PlyParser {
 }
 
 /** One row packed as dpges/scene/pack.py does: a gets a_g0, b the other vec4s (module doc). */
-function packRow(set, v, deg, lobes, h, a, b, r, nv) {
-  const x = v("x"), y = v("y"), z = v("z");
-  let qw = v("rot_0"), qx = v("rot_1"), qy = v("rot_2"), qz = v("rot_3");
+function packRow(c, v, sigmoid, a, b, r) {
+  const x = v(c.xyz[0]), y = v(c.xyz[1]), z = v(c.xyz[2]);
+  let qw = v(c.rot[0]), qx = v(c.rot[1]), qy = v(c.rot[2]), qz = v(c.rot[3]);
   const qn = Math.hypot(qw, qx, qy, qz) || 1;
   qw /= qn; qx /= qn; qy /= qn; qz /= qn;
-  const o = r * (nv - 1) * 4;
-  if (set === "surfels") {
-    a.set([x, y, z, v("opacity") - 1000], r * 4);
-    const su = Math.exp(v("scale_0")), sv = Math.exp(v("scale_1"));
+  const o = r * (c.nv - 1) * 4;
+  if (c.set === "surfels") {
+    a.set([x, y, z, v(c.opacity) - 1000], r * 4);
+    const su = Math.exp(v(c.scale[0])), sv = Math.exp(v(c.scale[1]));
     // columns 0 and 1 of R(q) (dpges/kernels/projection.py quat_to_rotmat)
-    const c0 = [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy + qw * qz), 2 * (qx * qz - qw * qy)];
-    const c1 = [2 * (qx * qy - qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz + qw * qx)];
-    b.set([c0[0] * su, c0[1] * su, c0[2] * su, 0, c1[0] * sv, c1[1] * sv, c1[2] * sv, 0], o);
+    b[o] = (1 - 2 * (qy * qy + qz * qz)) * su; b[o + 1] = 2 * (qx * qy + qw * qz) * su; b[o + 2] = 2 * (qx * qz - qw * qy) * su;
+    b[o + 3] = 0;
+    b[o + 4] = 2 * (qx * qy - qw * qz) * sv; b[o + 5] = (1 - 2 * (qx * qx + qz * qz)) * sv; b[o + 6] = 2 * (qy * qz + qw * qx) * sv;
+    b[o + 7] = 0;
   } else {
-    let op = v("opacity");
-    op = h.sigmoid ? 1 / (1 + Math.exp(-op)) : Math.max(op, 0);
+    let op = v(c.opacity);
+    op = sigmoid ? 1 / (1 + Math.exp(-op)) : Math.max(op, 0);
     a.set([x, y, z, op], r * 4);
-    b.set([qw, qx, qy, qz, Math.exp(v("scale_0")), Math.exp(v("scale_1")), Math.exp(v("scale_2")), 0], o);
+    b[o] = qw; b[o + 1] = qx; b[o + 2] = qy; b[o + 3] = qz;
+    b[o + 4] = Math.exp(v(c.scale[0])); b[o + 5] = Math.exp(v(c.scale[1])); b[o + 6] = Math.exp(v(c.scale[2])); b[o + 7] = 0;
   }
-  // SH, channel-major: vec4 j of channel c holds coefficients 4j..4j+3 (f_rest_{c*M + k - 1})
-  const nCoef = (deg + 1) * (deg + 1), nvSh = shVec4(deg), m = (h.fileDeg + 1) * (h.fileDeg + 1) - 1;
+  // SH, channel-major: vec4 j of channel c holds coefficients 4j..4j+3 (zero past the degree)
   let p = o + 8;
-  for (let c = 0; c < 3; c++) {
-    for (let k = 0; k < nvSh * 4; k++) {
-      b[p++] = k >= nCoef ? 0 : (k === 0 ? v(`f_dc_${c}`) : v(`f_rest_${c * m + k - 1}`));
-    }
-  }
-  for (let l = 0; l < lobes; l++) {
-    const par = (q) => v(`sb_params_${q * h.kFile + l}`);  // DBS layout: parameter q of lobe l
-    const th = par(3), ph = par(4);
+  for (let k = 0; k < c.sh.length; k++) b[p++] = c.sh[k] === null ? 0 : v(c.sh[k]);
+  for (const lobe of c.sb) {  // DBS layout: sb_params_{q*K + l} = parameter q (r, g, b, theta, phi, beta~) of lobe l
+    const th = v(lobe[3]), ph = v(lobe[4]);
     const sp = (t) => { const u = SB_BETA * t; return (u > 20 ? u : Math.log1p(Math.exp(u))) / SB_BETA; };
-    b.set([Math.sin(th) * Math.cos(ph), Math.sin(th) * Math.sin(ph), Math.cos(th), 4 * Math.exp(par(5)),
-           sp(par(0)), sp(par(1)), sp(par(2)), 0], p);
+    b[p] = Math.sin(th) * Math.cos(ph); b[p + 1] = Math.sin(th) * Math.sin(ph); b[p + 2] = Math.cos(th);
+    b[p + 3] = 4 * Math.exp(v(lobe[5]));
+    b[p + 4] = sp(v(lobe[0])); b[p + 5] = sp(v(lobe[1])); b[p + 6] = sp(v(lobe[2])); b[p + 7] = 0;
     p += 8;
   }
 }

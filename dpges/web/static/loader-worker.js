@@ -3,10 +3,9 @@
 // files of hundreds of MB, and memory holds only the bytes not yet parsed.
 import {FormatError, parserFor} from "./formats.js";
 
-let cancelled = false;
-
 async function* chunks(source) {
   if (source.file) {
+    postMessage({type: "size", total: source.file.size});
     const reader = source.file.stream().getReader();
     for (;;) { const {done, value} = await reader.read(); if (done) return; yield value; }
   }
@@ -29,7 +28,6 @@ async function load(source) {
   };
   try {
     for await (const piece of chunks(source)) {
-      if (cancelled) return;
       loaded += piece.length;
       if (!parser) {
         pending.push(piece);
@@ -45,7 +43,7 @@ async function load(source) {
       }
       postMessage({type: "progress", loaded});
     }
-    if (!parser) throw new FormatError("the file is empty");
+    if (!parser) throw new FormatError(loaded ? `only ${loaded} bytes: not a model file` : "the file is empty");
     parser.finish();
   } catch (e) {
     const msg = e instanceof FormatError ? e.message : `${e.name || "Error"}: ${e.message}`;
@@ -53,7 +51,4 @@ async function load(source) {
   }
 }
 
-onmessage = (ev) => {
-  if (ev.data.cancel) { cancelled = true; return; }
-  load(ev.data);
-};
+onmessage = (ev) => load(ev.data);  // the page terminates the worker to cancel a load

@@ -107,6 +107,10 @@ export class Renderer {
 
   /** Start a model: settings + the two sets' colour layouts (rows come with append). */
   setModel(header) {
+    if (this.sets) {  // a new model replaces the old one: free its buffers and VAOs
+      for (const set of Object.values(this.sets)) { this.gl.deleteBuffer(set.a.buf); this.gl.deleteBuffer(set.b.buf); }
+      for (const v of Object.values(this.vaos)) this.gl.deleteVertexArray(v.vao);
+    }
     this.settings = header.settings;
     const half = header.format === "dpweb";
     this.sets = {surfels: new PrimitiveSet(this.gl, header.surfels, half),
@@ -146,7 +150,8 @@ export class Renderer {
 
   _program(name, K) {
     const set = name === "gaussian" ? this.sets.gaussians : this.sets.surfels;
-    const defines = {DP_NUM_LAYERS: K, DP_SH_VEC4: set.nShVec4, DP_SB_LOBES: set.sbLobes, DP_NCOL: set.vec4s - 3};
+    const defines = {DP_SH_VEC4: set.nShVec4, DP_SB_LOBES: set.sbLobes, DP_NCOL: set.vec4s - 3};
+    if (name !== "peel") defines.DP_NUM_LAYERS = K;  // the peel program is the same for every K
     const key = `${name}|${JSON.stringify(defines)}|${JSON.stringify(this._constants())}`;
     if (this.compiled[key]) return this.compiled[key];
     const gl = this.gl, {doc, files} = this.programs;
@@ -207,8 +212,10 @@ export class Renderer {
     return vao;
   }
 
-  _targets(w, h) {
-    if (this.targets && this.targets.w === w && this.targets.h === h) return this.targets;
+  /** Render targets for w x h and K layers (layer textures only for the layers in use: at 4K a
+   * layer costs 24 bytes a pixel). */
+  _targets(w, h, K) {
+    if (this.targets && this.targets.w === w && this.targets.h === h && this.targets.K >= K) return this.targets;
     const gl = this.gl;
     if (this.targets) {
       for (const t of this.targets.textures) gl.deleteTexture(t);
@@ -225,8 +232,9 @@ export class Renderer {
       return t;
     };
     const depth = tex(gl.DEPTH_COMPONENT24);
-    const col = [0, 1, 2, 3].map(() => tex(gl.RGBA16F));
-    const key = [0, 1, 2, 3].map(() => tex(gl.RGBA32F));
+    const layers = [...Array(K).keys()];
+    const col = layers.map(() => tex(gl.RGBA16F));
+    const key = layers.map(() => tex(gl.RGBA32F));
     const acc = tex(this.floatBlend ? gl.RGBA32F : gl.RGBA16F);
     const dt = tex(gl.RGBA32F), dt2 = tex(gl.RGBA32F);
     const fbo = (colours) => {
@@ -239,11 +247,11 @@ export class Renderer {
       if (st !== gl.FRAMEBUFFER_COMPLETE) throw new WebGLError(`render target incomplete (0x${st.toString(16)})`);
       return f;
     };
-    const peel = [0, 1, 2, 3].map((k) => fbo([col[k], key[k]]));
+    const peel = layers.map((k) => fbo([col[k], key[k]]));
     const blend = fbo([acc, dt, dt2]);
     const gauss = fbo([acc]);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
-    this.targets = {w, h, depth, col, key, acc, dt, dt2, peel, blend, gauss,
+    this.targets = {w, h, K, depth, col, key, acc, dt, dt2, peel, blend, gauss,
                     textures: [depth, ...col, ...key, acc, dt, dt2], fbos: [...peel, blend, gauss]};
     return this.targets;
   }
@@ -282,7 +290,7 @@ export class Renderer {
     if (this.canvas.width !== cam.width || this.canvas.height !== cam.height) {
       this.canvas.width = cam.width; this.canvas.height = cam.height;
     }
-    const tg = this._targets(cam.width, cam.height);
+    const tg = this._targets(cam.width, cam.height, K);
     gl.viewport(0, 0, cam.width, cam.height);
     gl.disable(gl.BLEND); gl.disable(gl.CULL_FACE); gl.enable(gl.DEPTH_TEST);
 

@@ -52,10 +52,16 @@ function settingsNow() {
 }
 
 function render() {
-  if (!renderer || !state.header || !view) return null;
+  if (!renderer || !state.header || !view || state.broken) return null;
   const t0 = performance.now();
-  renderer.draw(camera(), settingsNow());
-  renderer.sync();  // forced completion: the time below is the frame's real cost
+  try {
+    renderer.draw(camera(), settingsNow());
+    renderer.sync();  // forced completion: the time below is the frame's real cost
+  } catch (e) {
+    state.broken = true;  // a shader or render-target failure: say so once, stop drawing
+    showError(e instanceof WebGLError ? e.message : `drawing failed: ${e.message}`);
+    return null;
+  }
   const ms = performance.now() - t0;
   state.lastMs = ms;
   state.frameMs.push(ms);
@@ -132,6 +138,7 @@ function setHome() { if (view) view.home = homeCamera().home; }
 function load(source) {
   if (worker) worker.terminate();
   $("error").classList.remove("show");
+  state.broken = false;
   Object.assign(state, {header: null, loading: true, counts: {surfels: 0, gaussians: 0}, bytes: 0, total: null,
                         skipped: 0, error: null, t0: performance.now(), firstSurfelMs: null, doneMs: null});
   $("progress").style.display = "block";
@@ -251,6 +258,11 @@ canvas.addEventListener("pointermove", (e) => {
 canvas.addEventListener("wheel", (e) => { if (view) { view.dolly(-Math.sign(e.deltaY)); moved(); } e.preventDefault(); },
                         {passive: false});
 window.addEventListener("resize", () => { dirty = true; });
+canvas.addEventListener("webglcontextlost", (e) => {
+  e.preventDefault();
+  state.broken = true;
+  showError("the WebGL context was lost (GPU reset or out of GPU memory); reload the page to view the model again");
+});
 
 for (const b of document.querySelectorAll("#modes button")) b.onclick = () => press(String(VIEW_MODES.indexOf(b.dataset.mode) + 1));
 $("layer-prev").onclick = () => press("[");
