@@ -372,7 +372,7 @@ def test_cli_errors_are_one_line(monkeypatch, capsys, tmp_path, run_dir):
 
 def test_run_serve_in_a_subprocess(run_dir, model_bytes):
     code = ("import sys; from dpges.web.serve import ServeConfig, run_serve; "
-            f"sys.exit(run_serve(ServeConfig(model={str(run_dir)!r}, port=0, quiet=True)))")
+            f"sys.exit(run_serve(ServeConfig(model={str(run_dir)!r}, port=0, quiet=True, web_format=False)))")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -416,7 +416,7 @@ def test_run_serve_in_a_subprocess(run_dir, model_bytes):
 def test_non_loopback_host_warns(run_dir, capsys, monkeypatch):
     # run_serve on 0.0.0.0, stopped at once by a serve_forever that returns: only the messages are checked
     monkeypatch.setattr(serve_mod.ViewerServer, "serve_forever", lambda self, poll_interval=0.5: None)
-    assert run_serve(ServeConfig(model=run_dir, host="0.0.0.0", port=0)) == 0
+    assert run_serve(ServeConfig(model=run_dir, host="0.0.0.0", port=0, web_format=False)) == 0
     cap = capsys.readouterr()
     assert "reachable from the network" in cap.err and len(cap.err.strip().splitlines()) <= 2
     assert re.search(r"http://127\.0\.0\.1:\d+/", cap.out)

@@ -3,6 +3,7 @@ render of the quantised rows against the full-precision one (>= 40 dB required).
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -96,3 +97,52 @@ def test_quantised_render_matches_full_precision(tiny_full_run):
     assert r["dpweb_bytes"] * 2.5 < r["ply_bytes"]
     header, s, g = read_dpweb(out / "model.dpweb")
     assert (s.count, g.count) == (r["n_surfels"], r["n_gaussians"])
+
+
+def test_serve_converts_a_ply_once_and_redoes_a_changed_one(tiny_full_run, tmp_path, monkeypatch):
+    import shutil
+
+    from dpges.web.serve import web_copy
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    ply = tmp_path / "m" / "model.ply"
+    ply.parent.mkdir()
+    shutil.copy(tiny_full_run / "model.ply", ply)
+    first = web_copy(ply)
+    assert first.exists() and first.parent == tmp_path / "cache" / "dpges" / "web"
+    stamp = first.stat().st_mtime_ns
+    assert web_copy(ply) == first and first.stat().st_mtime_ns == stamp  # reused, not rewritten
+    header, s, g = read_dpweb(first)
+    assert s.count > 0 and g.count > 0
+    data = ply.read_bytes()
+    ply.write_bytes(data)  # same bytes, new modification time: converted again
+    import os
+
+    os.utime(ply, ns=(stamp + 10**9, stamp + 10**9))
+    assert web_copy(ply) != first
+
+
+def test_dpges_serve_serves_the_web_format(tiny_full_run, tmp_path):
+    """`dpges serve RUN`: the page is pointed at the converted model.dpweb (surfels first)."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    proc = subprocess.Popen([sys.executable, "-m", "dpges", "serve", str(tiny_full_run), "--port", "0", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"(http://127\.0\.0\.1:\d+/)", line)
+        assert m, (line, proc.stderr.read() if proc.poll() is not None else "")
+        cfg = json.loads(urllib.request.urlopen(m.group(1) + "viewer-config.json", timeout=10).read())
+        assert cfg == {"url": "model.dpweb"}
+        head = urllib.request.urlopen(m.group(1) + "model.dpweb", timeout=10).read(8)
+        assert head == MAGIC
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+    assert proc.returncode == 0

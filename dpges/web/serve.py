@@ -64,6 +64,39 @@ class ServeConfig:
     """Open the viewer's URL in the default web browser."""
     quiet: bool = False
     """Do not log requests."""
+    web_format: bool = True
+    """Serve a model.ply as the web format (converted once and cached: surfels stream first and
+    draw at once, Gaussians follow chunk by chunk; ~3x fewer bytes).  --no-web-format serves the
+    file itself (the page parses PLY too, but GES's layout puts the surfels last)."""
+
+
+def web_copy(ply: Path) -> Path:
+    """The web-format copy of ``ply`` in the user cache (``$XDG_CACHE_HOME/dpges/web``), made when
+    missing; keyed by the file's path, size and modification time, so a changed model is redone."""
+    import hashlib
+    import time
+
+    st = ply.stat()
+    key = hashlib.sha1(f"{ply.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dpges" / "web"
+    out = cache / f"{ply.stem}-{key}.dpweb"
+    if out.exists():
+        return out
+    from dpges.render.gl import bounding_sphere
+    from dpges.render.model import open_model
+    from dpges.scene.pack import pack_gaussians, pack_surfels
+
+    from .export import start_cameras
+    from .format import write_dpweb
+
+    t0 = time.perf_counter()
+    opened = open_model(ply)  # with the run's config.json beside it: its training cameras start the view
+    ps, pg = pack_surfels(opened.model.surfels), pack_gaussians(opened.model.gaussians)
+    cams, up = start_cameras(opened)
+    write_dpweb(out, ps, pg, opened.settings, bounds=bounding_sphere(ps, pg), cameras=cams, up=up)
+    print(f"dpges serve: converted {ply} to the web format in {time.perf_counter() - t0:.1f} s "
+          f"({st.st_size / 1e6:.1f} -> {out.stat().st_size / 1e6:.1f} MB, cached as {out})", file=sys.stderr, flush=True)
+    return out
 
 
 class PortInUseError(OSError):
@@ -433,7 +466,15 @@ def run_serve(cfg: ServeConfig) -> int:
     if not bind.loopback:
         print(f"dpges serve: warning: listening on {cfg.host}, not loopback: the model is reachable from the network",
               file=sys.stderr, flush=True)
-    server, url = make_server(model, cfg.host, cfg.port, quiet=cfg.quiet)
+    server, url = make_server(model, cfg.host, cfg.port, quiet=cfg.quiet)  # the port is checked before any work
+    if cfg.web_format and model.suffix.lower() == ".ply":
+        try:
+            model = web_copy(model)
+        except BaseException:
+            server.server_close()
+            raise
+        server.model_key = "model.dpweb"
+        server.files = site_files(model, server.model_key)
     if "index.html" not in server.files:
         print("dpges serve: warning: the viewer's files (dpges/web/static/index.html) are missing; "
               "only the shaders and the model are served", file=sys.stderr, flush=True)
