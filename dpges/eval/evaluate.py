@@ -48,7 +48,6 @@ class EvalConfig:
 def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     from tqdm import tqdm
 
-    from dpges.data.dataset import load_dataset
     import torch
 
     from dpges.atomic import atomic_write_json
@@ -63,8 +62,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     data_path = cfg.data or run_cfg.get("data")
     if data_path is None:
         raise FileNotFoundError(f"no dataset known for {cfg.run_dir}: pass --data DATASET_FOLDER")
-    data = load_dataset(data_path, downscale=int(run_cfg.get("downscale") or 1),
-                        background=run_cfg.get("background"), num_random_points=0)
+    data = opened.dataset(data_path)
     views = data.test[: cfg.max_views] if cfg.max_views > 0 else data.test
     if not views:
         raise ValueError(f"{data_path} has no test views to evaluate")

@@ -17,7 +17,16 @@ from pathlib import Path
 from dpges.scene.params import Model, SceneError
 from dpges.scene.settings import RenderSettings
 
-__all__ = ["OpenedModel", "open_model", "find_model", "settings_from_config"]
+__all__ = ["OpenedModel", "open_model", "find_model", "settings_from_config", "mean_up"]
+
+
+def mean_up(cameras) -> "np.ndarray":
+    """The scene's up direction as the cameras see it: the mean of their -y axes (OpenCV), unit."""
+    import numpy as np
+
+    up = -np.mean(np.stack([np.asarray(c.R)[1] for c in cameras]), 0)
+    n = float(np.linalg.norm(up))
+    return up / n if n > 1e-9 else -np.asarray(cameras[0].R)[1]
 
 
 @dataclass
@@ -33,6 +42,18 @@ class OpenedModel:
     """Rows dropped because they held NaN/inf."""
     settings_source: str = "file"
     """Where the settings came from: file, GES file, config.json, defaults."""
+
+    def dataset(self, data=None):
+        """The run's dataset (or ``data``, a folder that overrides it) loaded as the run loaded it
+        (its downscale and background; no initial points), or None when neither is known."""
+        path = data or self.run_config.get("data")
+        if path is None:
+            return None
+        from dpges.data.dataset import load_dataset
+
+        cfg = self.run_config
+        return load_dataset(path, downscale=int(cfg.get("downscale") or 1), background=cfg.get("background"),
+                            num_random_points=0)
 
     def describe(self) -> str:
         m, s = self.model, self.settings

@@ -57,8 +57,9 @@ def orbit_cameras(cameras: list, n: int) -> list:
         A += P
         b += P @ c
     target = np.linalg.lstsq(A, b, rcond=None)[0]
-    up = -np.mean(np.stack([c.R[1] for c in cameras]), 0)  # camera -y is "up" in OpenCV
-    up /= np.linalg.norm(up)
+    from .model import mean_up
+
+    up = mean_up(cameras)
     rel = centres - target
     radius = float(np.mean(np.linalg.norm(rel, axis=1)))
     height = float(np.mean(rel @ up))
@@ -173,8 +174,6 @@ class RenderConfig:
 
 def render_cameras(cfg: RenderConfig, opened) -> tuple[list, tuple]:
     """The cameras of ``dpges render`` and the background to render over."""
-    from dpges.data.dataset import load_dataset
-
     run_cfg = opened.run_config
     data_path = cfg.data or run_cfg.get("data")
     bg = opened.settings.background
@@ -184,8 +183,7 @@ def render_cameras(cfg: RenderConfig, opened) -> tuple[list, tuple]:
         centre, radius = model_bounds(opened.model)
         bg = bg or (0.0, 0.0, 0.0)
         return model_orbit(centre, radius, cfg.frames, cfg.width, cfg.height, background=bg), bg
-    data = load_dataset(data_path, downscale=int(run_cfg.get("downscale") or 1),
-                        background=run_cfg.get("background"), num_random_points=0)
+    data = opened.dataset(data_path)
     views = data.test if cfg.cameras == "test" else data.train
     if not views:
         raise ValueError(f"{data_path} has no {cfg.cameras} views")

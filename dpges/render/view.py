@@ -524,8 +524,9 @@ class _Overlay:
 
 def start_view(opened, cfg: ViewConfig) -> tuple[OrbitController, tuple | None, str]:
     """(controller, dataset background or None, where the start camera came from)."""
-    from dpges.data.dataset import DatasetError, load_dataset
+    from dpges.data.dataset import DatasetError
 
+    from .model import mean_up
     from .offline import model_bounds, model_orbit
 
     centre, radius = model_bounds(opened.model)
@@ -538,18 +539,14 @@ def start_view(opened, cfg: ViewConfig) -> tuple[OrbitController, tuple | None, 
             note = f" (the run's dataset {data_path} is not there)"
         else:
             try:
-                data = load_dataset(data_path, downscale=int(run_cfg.get("downscale") or 1),
-                                    background=run_cfg.get("background"), num_random_points=0)
+                data = opened.dataset(data_path)
             except (DatasetError, OSError) as exc:
                 if cfg.data is not None:
                     raise
                 note = f" (the run's dataset could not be read: {_one_line(exc)})"
     if data is not None and data.train:
         cams = [v.camera for v in data.train]
-        up = -np.mean(np.stack([c.R[1] for c in cams]), 0)
-        if not np.linalg.norm(up) > 1e-6:
-            up = -cams[0].R[1]
-        ctrl = OrbitController.from_camera(cams[0], centre, up, radius)
+        ctrl = OrbitController.from_camera(cams[0], centre, mean_up(cams), radius)
         return ctrl, tuple(data.background), f"training camera {data.train[0].name} of {data_path}"
     cam = model_orbit(centre, radius, 1, cfg.width, cfg.height)[0]
     ctrl = OrbitController.from_camera(cam, centre, np.array([0.0, 0.0, 1.0]), radius)

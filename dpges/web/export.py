@@ -50,17 +50,14 @@ def start_cameras(opened) -> tuple[list, object]:
     if not data_path or not Path(data_path).exists():
         return [], None
     try:
-        from dpges.data.dataset import load_dataset
-
-        cfg = opened.run_config
-        data = load_dataset(data_path, downscale=int(cfg.get("downscale") or 1), background=cfg.get("background"),
-                            num_random_points=0)
+        data = opened.dataset()
     except Exception as exc:  # the site works without them: an orbit around the model
         print(f"dpges export-web: no start cameras ({exc})", file=sys.stderr)
         return [], None
+    from dpges.render.model import mean_up
+
     cams = [v.camera for v in data.train]
-    up = -np.mean(np.stack([c.R[1] for c in cams]), 0)
-    return cams[:8], up / max(np.linalg.norm(up), 1e-12)
+    return cams[:8], mean_up(cams)
 
 
 def export_web(cfg: ExportWebConfig) -> dict:
