@@ -50,3 +50,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, temp_prefix: str
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = True) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n").encode())
+
+
+def json_safe(obj):
+    """``obj`` with non-finite floats made JSON-valid: NaN -> None, +-inf -> "inf" / "-inf"
+    (dicts, lists and tuples walked)."""
+    import math
+
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj

@@ -30,7 +30,7 @@ class BenchConfig:
     """fps: the dataset's test cameras (when the run's dataset is there) or an orbit around the model."""
     matrices: Optional[Path] = None
     """fps: a text file of per-camera projection and view matrices as GES's eval program reads
-    them (see docs/METHOD.md), instead of --cameras."""
+    them (format: the dpges.eval.fps module docstring), instead of --cameras."""
     views: int = 20
     """fps: at most this many cameras (test views or orbit frames)."""
     rounds: int = 3

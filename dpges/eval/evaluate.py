@@ -50,7 +50,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
 
     import torch
 
-    from dpges.atomic import atomic_write_json
+    from dpges.atomic import atomic_write_json, json_safe
     from dpges.render.model import open_model
     from dpges.render.offline import frame_renderer, save_png
 
@@ -115,7 +115,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
         "per_view": per_view,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out_dir / "metrics.json", _json_safe(result))
+    atomic_write_json(out_dir / "metrics.json", json_safe(result))
     result["path"] = str(out_dir / "metrics.json")
     return result
 
@@ -128,16 +128,6 @@ def _renderer_label(cfg: EvalConfig, opened, draw) -> str:
                 f"num_layers={s.num_layers}, w={s.rim_weight:g}")
     return (f"dpges.kernels (backend={cfg.backend}), float images clamped to [0, 1], "
             f"num_layers={s.num_layers}, w={s.rim_weight:g}")
-
-
-def _json_safe(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 def format_summary(r: dict) -> str:

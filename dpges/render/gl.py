@@ -41,6 +41,12 @@ the depth of one layer; the number of layers per pixel."""
 _DISPLAY_MODE = {"all": 0, "surfels": 0, "gaussians": 0, "layer": 1, "transmittance": 2, "depth": 3, "layers": 4}
 
 
+def _timing(queries) -> "FrameTiming":
+    """Pass times from four GL_TIME_ELAPSED queries. moderngl reads them as 32-bit nanoseconds:
+    a pass over 4.295 s saturates at 2^32 - 1 and is reported as None (unknown), not 4295 ms."""
+    return FrameTiming(*[None if q.elapsed >= 0xFFFFFFFF else q.elapsed / 1e6 for q in queries])
+
+
 class GLError(RuntimeError):
     """No usable OpenGL context, or a shader/driver failure; the message says what to install."""
 
@@ -358,10 +364,9 @@ class GLRenderer:
         if queries is not None:
             if timing == "deferred":
                 self._pending.append(queries)
-                self.timing = (FrameTiming(*[q.elapsed / 1e6 for q in self._pending.pop(0)])
-                               if len(self._pending) > 2 else None)
+                self.timing = _timing(self._pending.pop(0)) if len(self._pending) > 2 else None
             else:
-                self.timing = FrameTiming(*[q.elapsed / 1e6 for q in queries])
+                self.timing = _timing(queries)
 
     @property
     def has_timer_queries(self) -> bool:
