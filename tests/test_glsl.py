@@ -22,11 +22,15 @@ VARIANTS = [(1, 1, 0), (2, 1, 2), (3, 1, 2), (4, 4, 0), (3, 3, 0), (2, 3, 2), (4
 @pytest.mark.parametrize("target", ["es300", "gl330"])
 @pytest.mark.parametrize("program", sorted(PROGRAMS))
 def test_programs_compile_for_both_targets(tmp_path, target, program):
-    for k, nv, lobes in VARIANTS:
+    # the program-specific switches: every display mode, every set of blend targets
+    extras = {"display": [{"DP_DISPLAY_MODE": m} for m in range(5)],
+              "blend": [{"DP_BLEND_DT": a, "DP_BLEND_DT2": b} for a, b in ((0, 0), (1, 0), (1, 1))]}.get(program, [{}])
+    for (k, nv, lobes), extra in [(v, e) for v in VARIANTS for e in extras]:
         vs, fs = program_source(program, target, {"DP_NUM_LAYERS": k, "DP_SH_VEC4": nv, "DP_SB_LOBES": lobes,
-                                                  "DP_NCOL": 3 * nv + 2 * lobes})
+                                                  "DP_NCOL": 3 * nv + 2 * lobes, **extra})
         for src, stage in ((vs, "vert"), (fs, "frag")):
-            path = tmp_path / f"{program}_{k}_{nv}_{lobes}.{stage}"
+            tag = "_".join(str(v) for v in extra.values())
+            path = tmp_path / f"{program}_{k}_{nv}_{lobes}_{tag}.{stage}"
             path.write_text(src)
             r = subprocess.run([VALIDATOR, str(path)], capture_output=True, text=True)
             assert r.returncode == 0, f"{target} {program} K={k} nv={nv} lobes={lobes} {stage}:\n{r.stdout}"

@@ -120,7 +120,10 @@ class _Targets:
         self.out = ctx.texture(size, 4, dtype="f4")
         for t in (self.acc, self.dt, self.dt2, self.out):
             t.filter = (0x2600, 0x2600)  # GL_NEAREST: every read is a texelFetch anyway
-        self.blend = ctx.framebuffer([self.acc, self.dt, self.dt2], self.depth)
+        # the blend pass writes only what the frame reads: DT for K >= 2, DT2 for K = 4 and two views
+        self.blend = {(False, False): ctx.framebuffer([self.acc], self.depth),
+                      (True, False): ctx.framebuffer([self.acc, self.dt], self.depth),
+                      (True, True): ctx.framebuffer([self.acc, self.dt, self.dt2], self.depth)}
         self.gauss = ctx.framebuffer([self.acc], self.depth)
         self.final = ctx.framebuffer([self.out])
 
@@ -133,7 +136,7 @@ class _Targets:
             self.peel.append(self.ctx.framebuffer([col, key], self.depth))
 
     def release(self) -> None:
-        for obj in (*self.peel, self.blend, self.gauss, self.final, self.depth, *self.col, *self.key, self.acc,
+        for obj in (*self.peel, *self.blend.values(), self.gauss, self.final, self.depth, *self.col, *self.key, self.acc,
                     self.dt, self.dt2, self.out):
             obj.release()
 
@@ -173,11 +176,12 @@ class GLRenderer:
         s = self.settings
         return {"DP_CUTOFF": s.cutoff, "DP_MIP_FILTER": s.mip, "DP_FRUSTUM_CLAMP": s.clamp}
 
-    def _program(self, name: str, num_layers: int):
+    def _program(self, name: str, num_layers: int, **extra):
         packed = self.gaussians if name == "gaussian" else self.surfels
         defines = {"DP_SH_VEC4": packed.n_sh_vec4, "DP_SB_LOBES": packed.sb_lobes, "DP_NCOL": packed.vec4s - 3}
         if name != "peel":  # the peel program is the same for every K
             defines["DP_NUM_LAYERS"] = num_layers
+        defines.update(extra)
         key = (name, tuple(sorted(defines.items())))
         if key not in self._programs:
             vs, fs = program_source(name, "gl330", defines, self._constants())
@@ -188,8 +192,8 @@ class GLRenderer:
                               f"{gl_info(self.ctx)['renderer']}: {exc}") from None
         return self._programs[key]
 
-    def _vao(self, name: str, num_layers: int):
-        prog = self._program(name, num_layers)
+    def _vao(self, name: str, num_layers: int, **extra):
+        prog = self._program(name, num_layers, **extra)
         key = id(prog)
         if key not in self._vaos:
             if name in ("peel", "gaussian"):
@@ -300,8 +304,11 @@ class GLRenderer:
                 self._set(prog, "u_layer", k)
                 vao.render(mgl.TRIANGLE_STRIP, vertices=4, instances=self.surfels.count)
 
+        want_dt2 = K == 4 or mode in ("transmittance", "layers")
+        blend_targets = (K >= 2 or want_dt2, want_dt2)
+
         def blend():
-            prog, vao = self._vao("blend", K)
+            prog, vao = self._vao("blend", K, DP_BLEND_DT=int(blend_targets[0]), DP_BLEND_DT2=int(blend_targets[1]))
             self._set(prog, "u_depth_map", depth_map)
             self._set(prog, "u_bg", bg)
             for k in range(K):
@@ -310,8 +317,9 @@ class GLRenderer:
                 self._set(prog, f"u_col{k}", 2 * k)
                 self._set(prog, f"u_key{k}", 2 * k + 1)
             ctx.depth_func = "1"  # GL_ALWAYS: every pixel gets its culling depth
-            tg.blend.depth_mask = True
-            tg.blend.use()
+            fbo = tg.blend[blend_targets]
+            fbo.depth_mask = True
+            fbo.use()
             vao.render(mgl.TRIANGLES, vertices=3)
 
         def gaussians():
@@ -335,7 +343,7 @@ class GLRenderer:
             tg.gauss.depth_mask = True
 
         def display():
-            prog, vao = self._vao("display", K)
+            prog, vao = self._vao("display", K, DP_DISPLAY_MODE=_DISPLAY_MODE[mode])
             tg.acc.use(0)
             tg.dt.use(1)
             tg.dt2.use(2)
@@ -344,8 +352,8 @@ class GLRenderer:
             tg.key[lk].use(4)
             for i, name in enumerate(("u_acc", "u_dt", "u_dt2", "u_layer_col", "u_layer_key")):
                 self._set(prog, name, i)
-            self._set(prog, "u_mode", _DISPLAY_MODE[mode])
             self._set(prog, "u_bg", bg)
+            self._set(prog, "u_depth_map", depth_map)
             self._set(prog, "u_depth_range", shown_depth)
             ctx.disable(mgl.DEPTH_TEST)
             if screen is None:
@@ -399,7 +407,8 @@ class GLRenderer:
 
     def read_layer(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Peeled layer ``k`` (0-based) of the last frame: colour (H, W, 4) = (c.rgb, A) and key
-        (H, W, 4) = (depth key q, surfel id + 1 (0 = empty), view depth z, eps)."""
+        (H, W, 4) = (depth key q, surfel id + 1 (0 = empty), view depth + margin D_k + eps_k, T_k).
+        Behind an opaque layer (T = 0) the later layers stay empty: nothing there changes the image."""
         tg = self._targets
         h, w = tg.size[1], tg.size[0]
         col = np.frombuffer(tg.col[k].read(), dtype=np.float16).reshape(h, w, 4).astype(np.float32)

@@ -20,9 +20,14 @@ uniform highp sampler2D u_key3;
 #endif
 uniform vec3 u_bg;
 
+// Targets written (DP_BLEND_DT, DP_BLEND_DT2): the loader attaches only what a frame reads.
 layout(location = 0) out vec4 o_acc;  // (C_s, 0): the Gaussian pass adds (t a c, t a)
-layout(location = 1) out vec4 o_dt;   // (D~_1, D~_2, T_1, T_2)
+#if DP_BLEND_DT
+layout(location = 1) out vec4 o_dt;   // (D~_1, D~_2, T_1, T_2): the Gaussians' t_s lookup (K >= 2)
+#endif
+#if DP_BLEND_DT2
 layout(location = 2) out vec4 o_dt2;  // (D~_3, T_3, T_K, n_layers): K = 4 lookups, display modes
+#endif
 
 float g_t = 1.0;
 vec3 g_c = vec3(0.0);
@@ -36,7 +41,7 @@ void layer(vec4 col, vec4 key, out float d_adj, out float t_after) {
     float a = ok ? col.a : 0.0;
     g_c += a * g_t * col.rgb;
     g_t *= 1.0 - a;
-    g_run = max(g_run, ok ? key.z + key.w : DP_BIG);
+    g_run = max(g_run, ok ? key.z : DP_BIG);  // key.z = D_k + eps_k
     d_adj = g_run;
     t_after = g_t;
     g_n += ok ? 1.0 : 0.0;
@@ -59,7 +64,11 @@ void main() {
 #endif
     if (!g_found) g_cull = g_run;  // k* = K
     o_acc = vec4(g_c + g_t * u_bg, 0.0);
+#if DP_BLEND_DT
     o_dt = vec4(d1, d2, t1, t2);
+#endif
+#if DP_BLEND_DT2
     o_dt2 = vec4(d3, t3, g_t, g_n);
+#endif
     gl_FragDepth = g_cull >= DP_BIG ? 1.0 : depth_key(g_cull);
 }

@@ -5,7 +5,8 @@ uniform highp sampler2D u_dt;
 uniform highp sampler2D u_dt2;
 uniform highp sampler2D u_layer_col;
 uniform highp sampler2D u_layer_key;
-uniform int u_mode;       // 0 colour, 1 one peeled layer, 2 transmittance T_K, 3 depth of the chosen layer, 4 layer count
+// DP_DISPLAY_MODE: 0 colour, 1 one peeled layer, 2 transmittance T_K, 3 depth of the chosen
+// layer, 4 layer count (compiled in: a CPU rasteriser runs every branch of a runtime switch)
 uniform int u_flip;
 uniform vec3 u_bg;
 uniform vec2 u_depth_range;  // near, far of the depth display
@@ -16,21 +17,22 @@ void main() {
     ivec2 px = ivec2(gl_FragCoord.xy);
     if (u_flip == 1) px.y = textureSize(u_acc, 0).y - 1 - px.y;
     vec3 c;
-    if (u_mode == 0) {
-        vec4 acc = texelFetch(u_acc, px, 0);
-        c = acc.rgb / (1.0 + acc.a);
-    } else if (u_mode == 1) {
-        vec4 lc = texelFetch(u_layer_col, px, 0);
-        float a = texelFetch(u_layer_key, px, 0).y > 0.0 ? lc.a : 0.0;
-        c = a * lc.rgb + (1.0 - a) * u_bg;
-    } else if (u_mode == 2) {
-        c = vec3(texelFetch(u_dt2, px, 0).z);
-    } else if (u_mode == 3) {
-        vec4 key = texelFetch(u_layer_key, px, 0);
-        float s = key.y > 0.0 ? clamp((key.z - u_depth_range.x) / (u_depth_range.y - u_depth_range.x), 0.0, 1.0) : 1.0;
-        c = vec3(1.0 - s);
-    } else {
-        c = vec3(texelFetch(u_dt2, px, 0).w / float(DP_NUM_LAYERS));
-    }
+#if DP_DISPLAY_MODE == 0
+    vec4 acc = texelFetch(u_acc, px, 0);
+    c = acc.rgb / (1.0 + acc.a);
+#elif DP_DISPLAY_MODE == 1
+    vec4 lc = texelFetch(u_layer_col, px, 0);
+    float a = texelFetch(u_layer_key, px, 0).y > 0.0 ? lc.a : 0.0;
+    c = a * lc.rgb + (1.0 - a) * u_bg;
+#elif DP_DISPLAY_MODE == 2
+    c = vec3(texelFetch(u_dt2, px, 0).z);
+#elif DP_DISPLAY_MODE == 3
+    vec4 key = texelFetch(u_layer_key, px, 0);
+    float z = exp(key.x / u_depth_map.y + u_depth_map.x);  // view depth from the depth key
+    float s = key.y > 0.0 ? clamp((z - u_depth_range.x) / (u_depth_range.y - u_depth_range.x), 0.0, 1.0) : 1.0;
+    c = vec3(1.0 - s);
+#else
+    c = vec3(texelFetch(u_dt2, px, 0).w / float(DP_NUM_LAYERS));
+#endif
     o_col = vec4(c, 1.0);
 }

@@ -14,9 +14,17 @@ uniform float u_w;                   // opacity modulation: A = min(1, w G)
 uniform float u_near;
 
 layout(location = 0) out vec4 o_col;  // (c.rgb, A)
-layout(location = 1) out vec4 o_key;  // (q, id + 1, z, eps); id + 1 = 0 marks an empty layer
+layout(location = 1) out vec4 o_key;  // (q, id + 1, z + eps, T_k); id + 1 = 0 marks an empty layer
 
 void main() {
+    // Early out: nothing follows an empty layer, and nothing behind an opaque one (T_{k-1} = 0)
+    // changes the result: its weights A T are 0, and k* (so d_cull) and the t_s thresholds the
+    // Gaussians can reach are fixed already. The layer stays empty there.
+    vec4 prev = vec4(0.0, 0.0, 0.0, 1.0);
+    if (u_layer > 0) {
+        prev = texelFetch(u_prev_key, ivec2(gl_FragCoord.xy), 0);
+        if (prev.y == 0.0 || prev.w == 0.0) discard;
+    }
     // 2DGS ray-splat intersection: k = x T_w - T_u, l = y T_w - T_v, p = k x l
     vec3 kk = gl_FragCoord.x * v_tw - v_tu;
     vec3 ll = gl_FragCoord.y * v_tw - v_tv;
@@ -29,11 +37,9 @@ void main() {
     if (!(z >= u_near) || !(g >= DP_MIN_ALPHA)) discard;  // NaN fails both tests too
     float q = depth_key(z);
     float id1 = v_id + 1.0;
-    if (u_layer > 0) {
-        vec4 prev = texelFetch(u_prev_key, ivec2(gl_FragCoord.xy), 0);
-        if (prev.y == 0.0 || !(q > prev.x || (q == prev.x && id1 > prev.y))) discard;
-    }
+    if (u_layer > 0 && !(q > prev.x || (q == prev.x && id1 > prev.y))) discard;
     gl_FragDepth = q;
-    o_col = vec4(v_col, min(1.0, u_w * g));
-    o_key = vec4(q, id1, z, v_eps);
+    float a = min(1.0, u_w * g);
+    o_col = vec4(v_col, a);
+    o_key = vec4(q, id1, z + v_eps, prev.w * (1.0 - a));
 }

@@ -148,10 +148,11 @@ export class Renderer {
     return {centre, radius};
   }
 
-  _program(name, K) {
+  _program(name, K, extra = {}) {
     const set = name === "gaussian" ? this.sets.gaussians : this.sets.surfels;
     const defines = {DP_SH_VEC4: set.nShVec4, DP_SB_LOBES: set.sbLobes, DP_NCOL: set.vec4s - 3};
     if (name !== "peel") defines.DP_NUM_LAYERS = K;  // the peel program is the same for every K
+    Object.assign(defines, extra);
     const key = `${name}|${JSON.stringify(defines)}|${JSON.stringify(this._constants())}`;
     if (this.compiled[key]) return this.compiled[key];
     const gl = this.gl, {doc, files} = this.programs;
@@ -248,11 +249,12 @@ export class Renderer {
       return f;
     };
     const peel = layers.map((k) => fbo([col[k], key[k]]));
-    const blend = fbo([acc, dt, dt2]);
+    // the blend pass writes only what the frame reads: DT for K >= 2, DT2 for K = 4 and two views
+    const blend = {"00": fbo([acc]), "10": fbo([acc, dt]), "11": fbo([acc, dt, dt2])};
     const gauss = fbo([acc]);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
     this.targets = {w, h, K, depth, col, key, acc, dt, dt2, peel, blend, gauss,
-                    textures: [depth, ...col, ...key, acc, dt, dt2], fbos: [...peel, blend, gauss]};
+                    textures: [depth, ...col, ...key, acc, dt, dt2], fbos: [...peel, ...Object.values(blend), gauss]};
     return this.targets;
   }
 
@@ -319,7 +321,9 @@ export class Renderer {
       gl.drawArraysInstanced(gl.TRIANGLE_STRIP, 0, 4, S.count);
     }
     // 2. blend pass
-    const blend = this._program("blend", K);
+    const dt2 = K === 4 || mode === "transmittance" || mode === "layers";
+    const dt = K >= 2 || dt2;
+    const blend = this._program("blend", K, {DP_BLEND_DT: dt ? 1 : 0, DP_BLEND_DT2: dt2 ? 1 : 0});
     gl.useProgram(blend.prog);
     const bu = blend.uniforms;
     gl.uniform2f(bu.u_depth_map, depthMap[0], depthMap[1]);
@@ -328,7 +332,7 @@ export class Renderer {
       this._bind(2 * k, tg.col[k]); this._bind(2 * k + 1, tg.key[k]);
       gl.uniform1i(bu[`u_col${k}`], 2 * k); gl.uniform1i(bu[`u_key${k}`], 2 * k + 1);
     }
-    gl.bindFramebuffer(gl.FRAMEBUFFER, tg.blend);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, tg.blend[`${dt ? 1 : 0}${dt2 ? 1 : 0}`]);
     gl.depthFunc(gl.ALWAYS); gl.depthMask(true);
     gl.bindVertexArray(this.empty);
     gl.drawArrays(gl.TRIANGLES, 0, 3);
@@ -353,14 +357,14 @@ export class Renderer {
       this._bind(0, null); this._bind(1, null);
     }
     // 4. display into the canvas (image row 0 at the top)
-    const dp = this._program("display", K);
+    const dp = this._program("display", K, {DP_DISPLAY_MODE: MODES[mode]});
     gl.useProgram(dp.prog);
     const du = dp.uniforms;
     const lk = Math.min(Math.max(opts.layer || 0, 0), K - 1);
     [tg.acc, tg.dt, tg.dt2, tg.col[lk], tg.key[lk]].forEach((t, i) => this._bind(i, t));
     ["u_acc", "u_dt", "u_dt2", "u_layer_col", "u_layer_key"].forEach((n, i) => { if (du[n]) gl.uniform1i(du[n], i); });
-    gl.uniform1i(du.u_mode, MODES[mode]);
     gl.uniform1i(du.u_flip, 1);
+    if (du.u_depth_map) gl.uniform2f(du.u_depth_map, depthMap[0], depthMap[1]);
     if (du.u_bg) gl.uniform3f(du.u_bg, bg[0], bg[1], bg[2]);
     if (du.u_depth_range) gl.uniform2f(du.u_depth_range, shownDepth[0], shownDepth[1]);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
