@@ -98,5 +98,6 @@ def run_demo(cfg: DemoConfig) -> int:
     print()
     print(f"Renders, ground truth and error images: {run_dir / 'eval'}")
     print(f"Model (GES-compatible PLY): {run_dir / 'model.ply'}")
-    print(f"An orbit video: dpges render {run_dir} {out / 'orbit.gif'}")
+    print(f"An orbit video: dpges render {run_dir} {out / 'orbit.gif'} --renderer gl")
+    print(f"Look at it in real time: dpges view {run_dir}   (or in a browser: dpges serve {run_dir})")
     return 0
