@@ -158,6 +158,7 @@ class GLRenderer:
         if packed is None:
             packed = (pack_surfels(model.surfels), pack_gaussians(model.gaussians))
         self.settings = (settings or (model.settings if model is not None else None) or RenderSettings()).validate()
+        self._owns_ctx = ctx is None
         self.ctx = ctx if ctx is not None else create_context()
         self.surfels, self.gaussians = packed
         self._bounds = bounding_sphere(self.surfels, self.gaussians)
@@ -428,6 +429,11 @@ class GLRenderer:
             self._targets.release()
             self._targets = None
         for obj in (*self._vaos.values(), *self._programs.values(), *self._buffers.values()):
-            obj.release()
+            obj.release()  # (moderngl queries have no release; they go with the context)
         self._vaos.clear()
         self._programs.clear()
+        self._buffers.clear()
+        self._queries = None
+        self._pending.clear()
+        if self._owns_ctx:  # a context this renderer made goes with it
+            self.ctx.release()
