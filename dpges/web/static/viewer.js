@@ -110,14 +110,19 @@ function frame(now) {
     const u = (keys.has("e") ? 1 : 0) - (keys.has("q") ? 1 : 0);
     if (f || r || u) { view.fly(f * speed, r * speed, u * speed); moved(); }
   }
-  if (dirty) {
+  // While a model streams in, new rows alone redraw at most every max(250 ms, 4 frame times): on
+  // a slow renderer a frame per chunk would hold up the chunks behind it (a move still redraws).
+  const waitMs = state.loading && !keys.size && !state.moving ? Math.max(250, 4 * (state.lastMs || 0)) : 0;
+  if (dirty && now - (state.lastDraw || 0) >= waitMs) {
     dirty = false;
+    state.moving = false;
+    state.lastDraw = now;
     render();
     updateStats();
   }
   requestAnimationFrame(frame);
 }
-function moved() { state.userMoved = true; state.exactCamera = null; dirty = true; updateHash(); }
+function moved() { state.userMoved = true; state.moving = true; state.exactCamera = null; dirty = true; updateHash(); }
 
 // ---- loading ---------------------------------------------------------------------------------
 function homeCamera() {
