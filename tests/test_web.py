@@ -263,3 +263,47 @@ def test_corrupt_file_shows_an_error(browser, site, tmp_path, damage):
         page.close()
     finally:
         srv.close()
+
+
+def test_touch_gestures_orbit_and_pinch(browser, site):
+    """One finger orbits (the distance to the target is kept), two fingers pinch (it changes)."""
+    out, _ = site
+    srv = _Serving(out / "model.dpweb")
+    try:
+        ctx = browser.new_context(has_touch=True, viewport={"width": 400, "height": 300})
+        page = ctx.new_page()
+        page.goto(f"{srv.url}?size={SIZE}x{SIZE}")
+        page.evaluate("dpges.ready")
+        page.evaluate("dpges.press('h')")  # the panel sits over the small canvas's corner
+        cdp = ctx.new_cdp_session(page)
+
+        def view():
+            from urllib.parse import parse_qs
+
+            q = parse_qs(page.evaluate("dpges.state()")["hash"])
+            eye = np.array([float(v) for v in q["eye"][0].split(",")])
+            target = np.array([float(v) for v in q["target"][0].split(",")])
+            return eye, target
+
+        def touch(kind, points):
+            cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": [
+                {"x": x, "y": y, "id": i} for i, (x, y) in enumerate(points)]})
+
+        eye0, target0 = view()
+        touch("touchStart", [(40, 40)])
+        for x in range(40, 90, 5):
+            touch("touchMove", [(x, 40)])
+        touch("touchEnd", [])
+        eye1, target1 = view()
+        assert np.linalg.norm(eye1 - eye0) > 1e-3  # the camera moved
+        assert np.allclose(target1, target0, atol=1e-5)  # around the same target
+        assert abs(np.linalg.norm(eye1 - target1) - np.linalg.norm(eye0 - target0)) < 1e-3
+        touch("touchStart", [(30, 48), (66, 48)])
+        for d in range(0, 20, 4):
+            touch("touchMove", [(30 - d, 48), (66 + d, 48)])
+        touch("touchEnd", [])
+        eye2, target2 = view()
+        assert np.linalg.norm(eye2 - target2) < 0.9 * np.linalg.norm(eye1 - target1)  # spread fingers: closer
+        ctx.close()
+    finally:
+        srv.close()
