@@ -16,6 +16,12 @@ options (the snake_case spelling is accepted too), except those declared
 ``field(default=..., metadata={"positional": True})``: optional positionals (``nargs="?"``).  ``bool`` fields get ``--x/--no-x``;
 ``Literal[...]`` fields get choices; ``Optional[T]`` accepts the word ``none``;
 ``tuple[float, ...]`` fields take several values.
+
+Ranges live on the field too: ``field(default=20, metadata={"min": 1})`` (``min`` / ``max``
+inclusive, ``gt`` / ``lt`` exclusive).  They are shown in the help and checked by
+:func:`validate_config` before a command does any work; a config class may add cross-field
+checks in a ``check(self)`` method.  Every float option must be finite.  A bad value raises
+:class:`OptionError`, whose message names the option, the value and what is allowed.
 """
 
 from __future__ import annotations
@@ -29,6 +35,56 @@ import types
 import typing
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
+
+
+class OptionError(ValueError):
+    """An option value is outside what the command accepts (a usage error: exit code 2)."""
+
+
+def option_name(name: str) -> str:
+    """The command-line spelling of a field: ``log_every`` -> ``--log-every``."""
+    return f"--{name.replace('_', '-')}"
+
+
+def range_text(meta: Any) -> str:
+    """Human text of a field's range metadata, e.g. ``>= 1`` or ``> 0 and <= 4`` ('' if none)."""
+    parts = []
+    for key, op in (("min", ">="), ("gt", ">"), ("max", "<="), ("lt", "<")):
+        if key in meta:
+            parts.append(f"{op} {meta[key]}")
+    return " and ".join(parts)
+
+
+def check_value(name: str, value: Any, meta: Any, *, label: str | None = None) -> None:
+    """Raise :class:`OptionError` if ``value`` breaks the range in ``meta`` (or is a non-finite float)."""
+    import math
+
+    if value is None or isinstance(value, bool):
+        return
+    label = label or option_name(name)
+    values = value if isinstance(value, (tuple, list)) else (value,)
+    for v in values:
+        if isinstance(v, float) and not math.isfinite(v) and not meta.get("allow_nonfinite"):
+            raise OptionError(f"{label} {v}: must be a finite number")
+        if not isinstance(v, (int, float)):
+            continue
+        bad = (("min" in meta and v < meta["min"]) or ("max" in meta and v > meta["max"])
+               or ("gt" in meta and v <= meta["gt"]) or ("lt" in meta and v >= meta["lt"]))
+        if bad:
+            raise OptionError(f"{label} {_fmt(value)}: must be {range_text(meta)}")
+
+
+def validate_config(cfg: Any) -> None:
+    """Check every field of ``cfg`` against its range metadata, then ``cfg.check()`` if defined.
+
+    Raises :class:`OptionError` naming the first bad option.  Runs before any data is loaded
+    or any file is written (``dpges.cli.main`` calls it), so a bad option never costs work."""
+    for f in dataclasses.fields(cfg):
+        if f.init and not f.name.startswith("_"):
+            check_value(f.name, getattr(cfg, f.name), f.metadata)
+    check = getattr(cfg, "check", None)
+    if callable(check):
+        check()
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -87,6 +143,8 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None
         )
         help_text = docs.get(f.name, "")
+        if range_text(f.metadata):
+            help_text = f"{help_text} [{range_text(f.metadata)}]"
         kw: dict[str, Any] = {"help": help_text}
         origin = get_origin(tp)
         if tp is bool:

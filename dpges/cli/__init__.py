@@ -12,7 +12,7 @@ import importlib
 import inspect
 import sys
 
-from dpges.configs import add_dataclass_arguments, dataclass_from_args
+from dpges.configs import OptionError, add_dataclass_arguments, dataclass_from_args, validate_config
 
 #: command -> (module, config class, run function, one-line summary)
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
@@ -79,7 +79,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     cfg_cls, run = _load(ns.command)
-    cfg = dataclass_from_args(cfg_cls, ns)
+    try:
+        cfg = dataclass_from_args(cfg_cls, ns)
+        validate_config(cfg)
+    except OptionError as exc:  # a usage error, like argparse's own: exit 2 before any work
+        parser.exit(2, f"dpges {ns.command}: error: {exc}\n")
     try:
         return int(run(cfg) or 0)
     except KeyboardInterrupt:

@@ -20,9 +20,11 @@ Modes (the paper's variants, METHOD.md §8.4):
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
+
+from dpges.configs import OptionError, validate_config
 
 PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
@@ -77,25 +79,25 @@ class TrainConfig:
     """Method variant: full (DP-GES Full), base (SH colour, GES densification), ges (GES baseline)."""
     resume: bool = False
     """Continue the run in OUT from its last checkpoint (the configuration must match)."""
-    downscale: int = 1
+    downscale: int = field(default=1, metadata={"min": 1})
     """Divide image sizes by this factor when loading."""
     background: Optional[str] = None
     """Background colour: white or black (default: the dataset's, white for NeRF-Synthetic)."""
-    iters_a: Optional[int] = None
+    iters_a: Optional[int] = field(default=None, metadata={"min": 1})
     """Stage A (2DGS) iterations (default: preset)."""
-    iters_b: Optional[int] = None
+    iters_b: Optional[int] = field(default=None, metadata={"min": 0})
     """Stage B (MCMC Gaussians) iterations (default: preset)."""
-    iters_c: Optional[int] = None
+    iters_c: Optional[int] = field(default=None, metadata={"min": 0})
     """Stage C (joint) iterations (default: preset)."""
-    budget: Optional[int] = None
+    budget: Optional[int] = field(default=None, metadata={"min": 1})
     """Primitive budget N_target = surfels + Gaussians (default: preset)."""
-    init_points: Optional[int] = None
+    init_points: Optional[int] = field(default=None, metadata={"min": 1})
     """Random initial points for NeRF-Synthetic scenes without a point cloud (default: preset)."""
-    cap_a: Optional[int] = None
+    cap_a: Optional[int] = field(default=None, metadata={"min": 1})
     """Stage A (2DGS) densification stops growing beyond this many splats (default: preset)."""
-    num_layers: Optional[int] = None
+    num_layers: Optional[int] = field(default=None, metadata={"min": 1, "max": 4})
     """Peeled surfel layers, 1-4 (default: mode; 3)."""
-    rim_weight: Optional[float] = None
+    rim_weight: Optional[float] = field(default=None, metadata={"gt": 0, "max": 255})
     """Surfel opacity modulation w in alpha = min(1, w G) (default: mode; 30)."""
     trans_grad: Optional[bool] = None
     """Let the Gaussian pass send gradients to surfel geometry through the transmittance."""
@@ -106,7 +108,7 @@ class TrainConfig:
     contrib_prune: Optional[bool] = None
     """GES contribution pruning of Gaussians early in stage C (default: on for GES-style Gaussians, off
     for MCMC ones, spec A13)."""
-    eps_factor: float = 2.0
+    eps_factor: float = field(default=2.0, metadata={"gt": 0})
     """Margin constant c in eps = c (s_u + s_v) (spec A7)."""
     colour: Optional[Literal["sb", "sh"]] = None
     """Colour model: sb (spherical beta, 2 lobes) or sh (degree 3) (default: mode)."""
@@ -116,44 +118,44 @@ class TrainConfig:
     """Where stage B's Gaussians start (default: preset): points = the dataset's initial points (SfM,
     or random for NeRF-Synthetic; the paper), splats = the centres and colours of stage A's 2DGS
     splats, which sit on the surfaces already, so a short stage B is not spent condensing fog."""
-    lr_scale_c: Optional[float] = None
+    lr_scale_c: Optional[float] = field(default=None, metadata={"gt": 0})
     """Multiplier on the stage-C learning rates of Gaussian positions and opacities (default: preset;
     1 for paper, >1 for short schedules, whose few iterations cannot move them far enough otherwise)."""
-    surfel_scale_c: Optional[float] = None
+    surfel_scale_c: Optional[float] = field(default=None, metadata={"gt": 0})
     """Multiply the stage-A surfel scales when stage C starts (default: preset; paper 1 = copy them).
     A 2DGS splat of opacity 0.9 falls below alpha 0.5 at 1.1 sigma, the w = 30 disc stays opaque to
     2.6 sigma: shrinking keeps the hand-over render closer to stage A's, which a short stage C needs."""
-    lambda_s: float = 0.01
+    lambda_s: float = field(default=0.01, metadata={"min": 0})
     """Weight of L_s (surfel-only L1)."""
-    lambda_scale: Optional[float] = None
+    lambda_scale: Optional[float] = field(default=None, metadata={"min": 0})
     """Weight of L_scale (default: 1e-5 bounded / 5e-5 unbounded scenes; 0 in ges mode)."""
-    lambda_t: float = 0.08
+    lambda_t: float = field(default=0.08, metadata={"min": 0})
     """Weight of L_t (transmittance)."""
     geo: bool = False
     """Add the geometry regulariser L_geo (depth/normal against the cached stage-A maps)."""
-    sh_degree: Optional[int] = None
+    sh_degree: Optional[int] = field(default=None, metadata={"min": 0, "max": 3})
     """Maximum SH degree (default: preset)."""
-    checkpoint_every: Optional[int] = None
+    checkpoint_every: Optional[int] = field(default=None, metadata={"min": 1})
     """Write a checkpoint every N iterations (and at every stage end)."""
-    densify_until_a: Optional[int] = None
+    densify_until_a: Optional[int] = field(default=None, metadata={"min": 0})
     """Stage A densifies until this iteration."""
-    eps_recompute_at: Optional[int] = None
+    eps_recompute_at: Optional[int] = field(default=None, metadata={"min": 0})
     """Stage C iteration at which eps is recomputed (METHOD.md §6)."""
-    split_every: Optional[int] = None
+    split_every: Optional[int] = field(default=None, metadata={"min": 1})
     """Stage C large-Gaussian split interval."""
-    add_every: Optional[int] = None
+    add_every: Optional[int] = field(default=None, metadata={"min": 1})
     """Stage C error-driven Gaussian addition interval."""
-    prune_surfels_every: Optional[int] = None
+    prune_surfels_every: Optional[int] = field(default=None, metadata={"min": 1})
     """Stage C surfel pruning interval."""
-    seed: int = 0
+    seed: int = field(default=0, metadata={"min": 0, "max": 2**32-1})
     """Random seed."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Torch device (auto: cuda if available)."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation (auto: compiled C++ on CPU, reference on GPU)."""
-    threads: int = 0
+    threads: int = field(default=0, metadata={"min": 0})
     """CPU threads (0: all cores)."""
-    log_every: int = 20
+    log_every: int = field(default=20, metadata={"min": 1})
     """Write a log line every N iterations."""
 
     def resolve(self, bounded: bool | None = None) -> "TrainConfig":
@@ -170,11 +172,16 @@ class TrainConfig:
         return cfg
 
     def validate(self) -> None:
-        if self.num_layers is not None and not 1 <= self.num_layers <= 4:
-            raise ValueError(f"--num-layers must be 1..4, got {self.num_layers}")
-        if self.rim_weight is not None and self.rim_weight <= 0:
-            raise ValueError(f"--rim-weight must be > 0, got {self.rim_weight}")
-        for name in ("iters_a", "iters_b", "iters_c", "budget"):
-            v = getattr(self, name)
-            if v is not None and v < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+        """Every option in its range (field metadata) and the cross-field rules of ``check``."""
+        validate_config(self)
+
+    def check(self) -> None:
+        if self.background is not None:
+            from dpges.data.dataset import DatasetError, parse_background
+
+            try:
+                parse_background(self.background, "white")
+            except DatasetError as exc:
+                raise OptionError(f"--background {self.background}: {exc}") from None
+        if Path(self.out).exists() and not Path(self.out).is_dir():
+            raise OptionError(f"OUT {self.out} is a file, not a folder; choose a folder for the run")
