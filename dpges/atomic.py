@@ -43,6 +43,48 @@ def atomic_open(path: str | os.PathLike, *, temp_prefix: str | None = None) -> I
         raise
 
 
+#: temp names written by atomic_open: ``.<name>.<pid>.<8 hex>.tmp``
+_TEMP_RE = None
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete temp files that interrupted atomic writes left in ``folder`` (those whose writing
+    process is gone); returns what was removed.  The destination files are never touched."""
+    import re
+
+    global _TEMP_RE
+    if _TEMP_RE is None:
+        _TEMP_RE = re.compile(r"^\..+\.(\d+)\.[0-9a-f]{8}\.tmp$")
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for p in entries:
+        m = _TEMP_RE.match(p.name)
+        if not m or not p.is_file():
+            continue
+        pid = int(m.group(1))
+        if pid != os.getpid() and _alive(pid):
+            continue  # another process is writing it right now
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, temp_prefix: str | None = None) -> None:
     with atomic_open(path, temp_prefix=temp_prefix) as f:
         f.write(data)

@@ -162,13 +162,16 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
         else:
             raise TypeError(f"{cls.__name__}.{f.name}: unsupported config type {tp!r}")
         if has_default:
-            kw["default"] = default
+            # SUPPRESS: an option not given is absent from the namespace, so the config knows
+            # which options the user gave (``given_options``); the default comes from the class
+            kw["default"] = argparse.SUPPRESS
             if kw["help"] is not None and default is not None and tp is not bool:
                 kw["help"] = f"{help_text} (default: {_fmt(default)})"
             elif tp is bool:
                 kw["help"] = f"{help_text} (default: {'on' if default else 'off'})"
             if f.metadata.get("positional"):
                 kw.pop("action", None)
+                kw["default"] = default  # argparse feeds SUPPRESS through a positional's type
                 parser.add_argument(f.name, metavar=f.name.upper(), nargs="?", **kw)
                 continue
             names = [f"--{f.name.replace('_', '-')}"]
@@ -198,7 +201,21 @@ def dataclass_from_args(cls: type, ns: argparse.Namespace):
         if get_origin(tp) is tuple and isinstance(v, list):
             v = tuple(v)
         values[f.name] = v
-    return cls(**values)
+    cfg = cls(**values)
+    object.__setattr__(cfg, "_given_options", frozenset(values))
+    return cfg
+
+
+def given_options(cfg: Any) -> frozenset[str]:
+    """Fields the user set: those given on the command line when ``cfg`` came from
+    :func:`dataclass_from_args`, plus every field that differs from its default."""
+    given = set(getattr(cfg, "_given_options", ()))
+    for f in dataclasses.fields(cfg):
+        if f.default is not dataclasses.MISSING and getattr(cfg, f.name) != f.default:
+            given.add(f.name)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            given.add(f.name)
+    return frozenset(given)
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

@@ -50,6 +50,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     from dpges import __version__
 
     parser.add_argument("--version", action="version", version=f"dpges {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the Python traceback of an error (also: DPGES_DEBUG=1; before or after the command)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, _, _, summary) in COMMANDS.items():
         if only in (name, "*"):
@@ -63,7 +65,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dpges.cli import errors
+
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = errors.debug_enabled()
+    if "--debug" in argv[: argv.index("--") if "--" in argv else len(argv)]:
+        argv.remove("--debug")  # accepted before or after the command
+        debug = True
     command = next((a for a in argv if not a.startswith("-")), None)
     if command not in COMMANDS:
         command = None
@@ -78,23 +86,32 @@ def main(argv: list[str] | None = None) -> int:
     if ns.command is None:
         parser.print_help()
         return 0
-    cfg_cls, run = _load(ns.command)
+    errors.install_sigterm()
     try:
+        cfg_cls, run = _load(ns.command)
         cfg = dataclass_from_args(cfg_cls, ns)
         validate_config(cfg)
     except OptionError as exc:  # a usage error, like argparse's own: exit 2 before any work
+        if debug:
+            raise
         parser.exit(2, f"dpges {ns.command}: error: {exc}\n")
+    except KeyboardInterrupt as exc:
+        print("dpges: interrupted", file=sys.stderr)
+        return errors.exit_code(exc)
     try:
         return int(run(cfg) or 0)
-    except KeyboardInterrupt:
-        print("dpges: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, OSError, RuntimeError) as exc:
-        # Our error classes (DatasetError, SceneError, ...) are ValueError/RuntimeError
-        # subclasses with messages written for the user: print them, not a traceback.
-        if getattr(cfg, "debug", False) or __import__("os").environ.get("DPGES_DEBUG"):
+    except KeyboardInterrupt as exc:
+        print(f"dpges {ns.command}: {'terminated' if isinstance(exc, errors.Terminated) else 'interrupted'}",
+              file=sys.stderr)
+        return errors.exit_code(exc)
+    except Exception as exc:
+        if debug:
             raise
-        print(f"dpges {ns.command}: error: {exc}", file=sys.stderr)
+        if errors.is_expected(exc):
+            print(f"dpges {ns.command}: error: {errors.describe(exc)}", file=sys.stderr)
+        else:
+            print(f"dpges {ns.command}: internal error ({type(exc).__name__}: {errors.describe(exc)}); "
+                  "rerun with --debug for the traceback and please report it", file=sys.stderr)
         return 1
 
 

@@ -7,11 +7,12 @@ either the previous complete checkpoint or the new complete one — never a torn
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import torch
 
-from dpges.atomic import atomic_open
+from dpges.atomic import atomic_write_bytes
 
 
 class CheckpointError(RuntimeError):
@@ -19,9 +20,13 @@ class CheckpointError(RuntimeError):
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    """Write ``state`` (tensors, dicts, numbers; RNG states included by the caller) atomically."""
-    with atomic_open(path) as f:
-        torch.save(state, f)
+    """Write ``state`` (tensors, dicts, numbers; RNG states included by the caller) atomically.
+
+    Serialised in memory first: torch's zip writer reports a full disk as an opaque
+    RuntimeError, a plain write reports ENOSPC with the file name."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getbuffer())
 
 
 def load_checkpoint(path: Path) -> dict:

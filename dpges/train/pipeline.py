@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from dpges.configs import config_to_dict
+from dpges.configs import config_to_dict, given_options, option_name
 
 from dpges.atomic import atomic_write_json
 
@@ -34,8 +34,9 @@ from .common import Progress, RunLog
 from .config import TrainConfig
 from .densify import TrainingError
 
-#: fields that may differ on --resume (they do not change the result's maths)
-RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "data", "out"}
+#: options that may differ on --resume and are applied (they do not change the result's maths;
+#: ``data`` may name a moved copy of the same dataset, checked by its fingerprint)
+RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out"}
 
 
 def pick_device(name: str) -> torch.device:
@@ -46,21 +47,86 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def _read_json(path: Path) -> dict:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise TrainingError(f"{path} is unreadable ({exc}); restore it or start a new run in another folder") from None
+    if not isinstance(value, dict):
+        raise TrainingError(f"{path} does not hold a JSON object; restore it or start a new run in another folder")
+    return value
+
+
 def _load_config(cfg: TrainConfig, out: Path) -> TrainConfig:
-    """Resolve (new run) or reload (resume) the configuration, refusing to clobber a run."""
+    """Resolve (new run) or reload (resume) the configuration, refusing to clobber a run.
+
+    On ``--resume`` every option the user gave is compared with the run's config.json: the
+    runtime options (``RUNTIME_FIELDS``) are applied, any other difference stops with a message
+    naming each option (a resumed run must be the run it started as)."""
     path = out / "config.json"
     if cfg.resume:
         if not path.exists():
             raise TrainingError(f"--resume: {path} does not exist; start the run without --resume")
-        saved = json.loads(path.read_text())
-        values = {f.name: saved.get(f.name, getattr(cfg, f.name)) for f in dataclasses.fields(TrainConfig)}
+        saved = _read_json(path)
+        names = {f.name for f in dataclasses.fields(TrainConfig) if f.init and not f.name.startswith("_")}
+        unknown = sorted(set(saved) - names)
+        if unknown:
+            raise TrainingError(f"--resume: {path} has options this version does not know ({', '.join(unknown)}); "
+                                "resume it with the dpges version that started it")
+        given = config_to_dict(cfg)
+        diffs = [f"{option_name(k)} {_show(given[k])} (the run has {_show(saved.get(k))})"
+                 for k in sorted(given_options(cfg) - RUNTIME_FIELDS) if k in saved and given[k] != saved[k]]
+        if diffs:
+            raise TrainingError(
+                f"--resume: {out} was started with other options: {'; '.join(diffs)}. Resume without them "
+                f"(runtime options may change: {', '.join(option_name(k) for k in sorted(RUNTIME_FIELDS - {'data', 'out', 'resume'}))}), "
+                "or start a new run in another folder with the new options")
+        values = {k: saved.get(k, getattr(cfg, k)) for k in names}
         for k in RUNTIME_FIELDS:
             values[k] = getattr(cfg, k)
-        return TrainConfig(**values)
+        values["data"] = Path(cfg.data)
+        try:
+            resumed = TrainConfig(**values)
+            resumed.validate()
+        except (TypeError, ValueError) as exc:
+            raise TrainingError(f"--resume: {path} holds an invalid configuration ({exc}); "
+                                "restore it or start a new run in another folder") from None
+        return resumed
     if path.exists():
         raise TrainingError(f"{out} already holds a training run (config.json); pass --resume to continue it, "
                             "or choose another output folder")
     return cfg
+
+
+def _show(v) -> str:
+    return "none" if v is None else (" ".join(map(str, v)) if isinstance(v, list) else str(v))
+
+
+def _check_dataset(out: Path, data, *, resume: bool) -> None:
+    """Save the dataset fingerprint (new run) or check it (resume; DatasetError on a mismatch)."""
+    from dpges.data.dataset import DatasetError
+    from dpges.data.fingerprint import dataset_fingerprint, fingerprint_differences
+
+    now = dataset_fingerprint(data)
+    path = out / "dataset.json"
+    if resume and path.exists():
+        diffs = fingerprint_differences(_read_json(path), now)
+        if diffs:
+            raise DatasetError(f"--resume: {data.root} is not the dataset {out} was trained on ({'; '.join(diffs)}); "
+                               "pass the run's dataset, or start a new run in another folder")
+        return
+    atomic_write_json(path, now)
+
+
+def _check_settings(rcfg: TrainConfig) -> None:
+    """The render settings model.ply will record, checked now rather than after training."""
+    from dpges.render.model import settings_from_config
+    from dpges.scene.params import SceneError
+
+    try:
+        settings_from_config(config_to_dict(rcfg)).validate("the training options")
+    except SceneError as exc:
+        raise TrainingError(str(exc)) from None
 
 
 def _make_stage(name: str, cfg: TrainConfig, data, device, results: dict):
@@ -90,28 +156,37 @@ def _empty_stage(name: str, cfg, data, device):
 
 
 class _Interrupt:
-    """Turn the first Ctrl-C into a flag so the loop can checkpoint; a second one aborts."""
+    """Turn the first Ctrl-C or SIGTERM into a flag so the loop can checkpoint; a second one
+    aborts at once (KeyboardInterrupt / Terminated: the atomic writes leave no torn file)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.hit = False
-        self._old = None
+        self.signum: int | None = None
+        self._old: dict = {}
 
     def __enter__(self):
+        from dpges.cli.errors import Terminated
+
         def handler(signum, frame):
             if self.hit:
-                raise KeyboardInterrupt
-            self.hit = True
-            print("\ndpges: interrupt received, saving a checkpoint (Ctrl-C again to abort)...", file=sys.stderr)
+                raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+            self.hit, self.signum = True, signum
+            what = "SIGTERM" if signum == signal.SIGTERM else "interrupt"
+            print(f"\ndpges: {what} received, saving a checkpoint (a second signal aborts at once)...",
+                  file=sys.stderr, flush=True)
 
-        try:
-            self._old = signal.signal(signal.SIGINT, handler)
-        except ValueError:  # not the main thread (e.g. tests)
-            self._old = None
+        for sig in self.SIGNALS:
+            try:
+                self._old[sig] = signal.signal(sig, handler)
+            except ValueError:  # not the main thread (e.g. tests)
+                pass
         return self
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
         return False
 
 
@@ -123,21 +198,34 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     from dpges.data.dataset import load_dataset
     from dpges.scene.ply import save_ply
 
+    from dpges.atomic import remove_stale_temps
+
     out = Path(cfg.out)
+    cfg.validate()
+    if out.exists() and not out.is_dir():
+        raise TrainingError(f"OUT {out} is a file, not a folder; choose a folder for the run")
     cfg = _load_config(cfg, out)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     pre = cfg.resolve()
+    _check_settings(pre)
+    device = pick_device(pre.device)
     data = load_dataset(cfg.data, downscale=cfg.downscale, background=cfg.background,
                         num_random_points=pre.init_points, seed=cfg.seed)
+    _check_data_limits(data, cfg)
     rcfg = cfg.resolve(bounded=data.bounded)
-    device = pick_device(rcfg.device)
     out.mkdir(parents=True, exist_ok=True)
     ckdir = out / "checkpoints"
     ckdir.mkdir(exist_ok=True)
+    for folder in (out, ckdir):
+        remove_stale_temps(folder)
+    _check_dataset(out, data, resume=cfg.resume)
     saved = config_to_dict(rcfg)
     if not (out / "config.json").exists():
         atomic_write_json(out / "config.json", saved)
+    elif _read_json(out / "config.json").get("data") != saved["data"]:
+        # resumed from a moved copy of the same dataset (the fingerprint matched): record where it is now
+        atomic_write_json(out / "config.json", {**_read_json(out / "config.json"), "data": saved["data"]})
     stages_path = out / "stages.json"
     stages_info = json.loads(stages_path.read_text()) if stages_path.exists() else {}
     names = ["A", "B", "C"] if rcfg.gaussian_init == "mcmc" else ["A", "C"]
@@ -214,18 +302,32 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
         summary.update(n_surfels=model.num_surfels, n_gaussians=model.num_gaussians,
                        model_mb=(out / "model.ply").stat().st_size / 1e6)
     summary["interrupted"] = interrupted
+    summary["signal"] = intr.signum
     return summary
 
 
+#: images smaller than this (after --downscale) cannot be trained on meaningfully
+MIN_IMAGE_SIDE = 8
+
+
+def _check_data_limits(data, cfg: TrainConfig) -> None:
+    """Limits that need the data: image sizes after --downscale, at least one training view."""
+    from dpges.data.dataset import DatasetError
+
+    if not data.train:
+        raise DatasetError(f"{data.root}: the dataset has no training views")
+    small = min(min(v.camera.width, v.camera.height) for v in data.views)
+    if small < MIN_IMAGE_SIDE:
+        raise DatasetError(f"--downscale {cfg.downscale} leaves images of {small} px on their short side in "
+                           f"{data.root} (at least {MIN_IMAGE_SIDE} needed); use a smaller --downscale")
+
+
 def run_train(cfg: TrainConfig) -> int:
-    try:
-        summary = train(cfg)
-    except TrainingError as exc:
-        print(f"dpges train: {exc}", file=sys.stderr)
-        return 1
+    summary = train(cfg)  # errors reach dpges.cli.main, which prints them as one line
     if not summary["finished"]:
-        print(f"dpges train: stopped; continue with `dpges train {cfg.data} {cfg.out} --resume`", file=sys.stderr)
-        return 130
+        print(f"dpges train: stopped; checkpoint saved in {Path(cfg.out) / 'checkpoints'}; continue with "
+              f"`dpges train {cfg.data} {cfg.out} --resume`", file=sys.stderr)
+        return 128 + int(summary.get("signal") or signal.SIGINT)
     st = summary["stages"]
     print(f"\ntrained {summary['out']}: {summary['n_surfels']} surfels + {summary['n_gaussians']} Gaussians, "
           f"model.ply {summary['model_mb']:.1f} MB; stage times: "
