@@ -35,11 +35,15 @@ def atomic_open(path: str | os.PathLike, *, temp_prefix: str | None = None) -> I
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None and (
+                exc.filename is None or str(exc.filename) == str(tmp)):
+            # name the file the user asked for, not our temp name
+            raise type(exc)(exc.errno, exc.strerror, str(path)) from exc
         raise
 
 
@@ -73,6 +77,22 @@ def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
         except OSError:
             pass
     return removed
+
+
+def check_writable(folder: str | os.PathLike) -> None:
+    """Raise the OSError a write into ``folder`` would meet (read-only, permissions, a file in
+    the way), before any work is done; the folder is created if missing (and its parents)."""
+    import tempfile
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(20, "Not a directory", str(folder))
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".dpges-probe."):
+            pass
+    except OSError as exc:
+        raise type(exc)(exc.errno, exc.strerror, str(folder)) from None
 
 
 def _alive(pid: int) -> bool:

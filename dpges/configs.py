@@ -18,7 +18,7 @@ options (the snake_case spelling is accepted too), except those declared
 ``tuple[float, ...]`` fields take several values.
 
 Ranges live on the field too: ``field(default=20, metadata={"min": 1})`` (``min`` / ``max``
-inclusive, ``gt`` / ``lt`` exclusive).  They are shown in the help and checked by
+inclusive, ``gt`` / ``lt`` exclusive; ``exists`` for an input path that must be there).  They are shown in the help and checked by
 :func:`validate_config` before a command does any work; a config class may add cross-field
 checks in a ``check(self)`` method.  Every float option must be finite.  A bad value raises
 :class:`OptionError`, whose message names the option, the value and what is allowed.
@@ -62,6 +62,8 @@ def check_value(name: str, value: Any, meta: Any, *, label: str | None = None) -
     if value is None or isinstance(value, bool):
         return
     label = label or option_name(name)
+    if meta.get("exists") and not Path(value).expanduser().exists():
+        raise OptionError(f"{label} {value}: no such file or folder; check the path")
     values = value if isinstance(value, (tuple, list)) else (value,)
     for v in values:
         if isinstance(v, float) and not math.isfinite(v) and not meta.get("allow_nonfinite"):
@@ -81,10 +83,19 @@ def validate_config(cfg: Any) -> None:
     or any file is written (``dpges.cli.main`` calls it), so a bad option never costs work."""
     for f in dataclasses.fields(cfg):
         if f.init and not f.name.startswith("_"):
-            check_value(f.name, getattr(cfg, f.name), f.metadata)
-    check = getattr(cfg, "check", None)
+            positional = f.metadata.get("positional") or (
+                f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+            check_value(f.name, getattr(cfg, f.name), f.metadata, label=f.name.upper() if positional else None)
+    # cross-field rules: ``check`` (raises OptionError), or an older ``validate`` whose
+    # ValueErrors (SynthError, ...) are usage errors too
+    check = getattr(cfg, "check", None) or getattr(cfg, "validate", None)
     if callable(check):
-        check()
+        try:
+            check()
+        except OptionError:
+            raise
+        except ValueError as exc:
+            raise OptionError(str(exc)) from None
 
 
 def field_docs(cls: type) -> dict[str, str]:

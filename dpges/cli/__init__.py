@@ -41,9 +41,17 @@ def _load(name: str):
     return getattr(mod, cfg_name), getattr(mod, fn_name)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors: ``dpges train: error: argument --mode: invalid
+    choice ... (see dpges train --help)`` instead of the usage block, exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The top-level parser; sub-command configs are imported only for ``only`` (or all with "*")."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="dpges",
         description="DP-GES: depth-peeled Gaussian-enhanced surfels. Train, evaluate and render.",
     )

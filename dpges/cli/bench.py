@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Literal, Optional
 
 BENCHMARKS = {"kernels": "kernels.py", "train-lego": "train_lego.py"}
+#: default output (relative to ./dpges-bench) of the scripted benchmarks
+DEFAULT_OUT = {"kernels": "kernels.json", "train-lego": "train_lego"}
 
 
 @dataclass
@@ -24,21 +26,33 @@ class BenchConfig:
 
     which: Literal["fps", "kernels", "train-lego"]
     """Which benchmark to run."""
-    model: Optional[Path] = field(default=None, metadata={"positional": True})
-    """fps: the model.ply or training run folder to time."""
+    model: Optional[Path] = field(default=None, metadata={"positional": True, "exists": True})
+    """fps: the model.ply or training run folder to time; train-lego: the NeRF-Synthetic lego
+    folder (required: the run trains it, about 30 minutes per mode on 2 cores)."""
     cameras: Literal["test", "orbit"] = "test"
     """fps: the dataset's test cameras (when the run's dataset is there) or an orbit around the model."""
-    matrices: Optional[Path] = None
+    matrices: Optional[Path] = field(default=None, metadata={"exists": True})
     """fps: a text file of per-camera projection and view matrices as GES's eval program reads
     them (format: the dpges.eval.fps module docstring), instead of --cameras."""
-    views: int = 20
+    views: int = field(default=20, metadata={"min": 1})
     """fps: at most this many cameras (test views or orbit frames)."""
-    rounds: int = 3
+    rounds: int = field(default=3, metadata={"min": 1})
     """fps: timed rounds over all cameras (the GES protocol uses 10)."""
     out: Optional[Path] = None
     """fps: JSON output (default: RUN/bench/fps.json, or fps.json beside the model.ply)."""
     args: tuple[str, ...] = ()
-    """Arguments passed to the kernels / train-lego script (use after `--`)."""
+    """Arguments passed to the kernels / train-lego script (use after `--`).  Their results go to
+    ./dpges-bench/ unless `-- --out PATH` says otherwise (never into the source tree's
+    benchmarks/results/ unless asked)."""
+
+    def check(self) -> None:
+        from dpges.configs import OptionError
+
+        if self.which == "fps" and self.model is None:
+            raise OptionError("bench fps needs the model: dpges bench fps MODEL_OR_RUN")
+        if self.which == "train-lego" and self.model is None and "--data" not in self.args:
+            raise OptionError("bench train-lego needs the lego dataset folder: dpges bench train-lego "
+                              "PATH/TO/nerf_synthetic/lego (it trains for about 30 minutes per mode)")
 
 
 def benchmarks_dir() -> Path:
@@ -57,4 +71,11 @@ def run_bench(cfg: BenchConfig) -> int:
 
         return run_fps(cfg)
     script = benchmarks_dir() / BENCHMARKS[cfg.which]
-    return subprocess.call([sys.executable, str(script), *cfg.args])
+    args = list(cfg.args)
+    if "--out" not in args:
+        out = Path.cwd() / "dpges-bench" / DEFAULT_OUT[cfg.which]
+        args += ["--out", str(out)]
+        print(f"dpges bench {cfg.which}: results go to {out} (choose with `-- --out PATH`)", file=sys.stderr)
+    if cfg.which == "train-lego" and cfg.model is not None:
+        args += ["--data", str(cfg.model)]
+    return subprocess.call([sys.executable, str(script), *args])

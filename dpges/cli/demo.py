@@ -11,9 +11,9 @@ Re-running with the same OUT_DIR resumes an interrupted demo (the scene is kept)
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Optional
 
 
 @dataclass
@@ -23,20 +23,31 @@ class DemoConfig:
 
     out_dir: Path = Path("dpges-demo")
     """Folder for everything the demo writes: OUT_DIR/scene (data) and OUT_DIR/run (training run)."""
-    width: int = 128
+    width: int = field(default=128, metadata={"min": 16, "max": 4096})
     """Image width and height of the generated scene, in pixels."""
-    num_train: int = 40
+    num_train: int = field(default=40, metadata={"min": 2, "max": 10000})
     """Number of training views."""
-    num_test: int = 10
+    num_test: int = field(default=10, metadata={"min": 1, "max": 10000})
     """Number of test views."""
-    seed: int = 0
+    seed: int = field(default=0, metadata={"min": 0, "max": 2**31 - 1})
     """Random seed of the scene generator and of training."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
-    """Training preset (tiny: a one-minute smoke run)."""
-    schedule: float = 0.25
-    """Fraction of the preset's iteration counts and intervals to train (1.0: the whole cpu
-    preset, ~4x longer; 0.25 (A 1000 / B 375 / C 2000 iterations) keeps the demo, first kernel
-    compilation included, under 10 minutes on 2 cores)."""
+    """Training preset (tiny: a smoke run of about a minute)."""
+    schedule: Optional[float] = field(default=None, metadata={"gt": 0, "max": 4})
+    """Fraction of the preset's iteration counts and intervals to train (default: 0.25 for the cpu
+    preset — A 1000 / B 375 / C 2000 iterations, which keeps the demo, first kernel compilation
+    included, under 10 minutes on 2 cores; 1.0 for the others)."""
+    iters_a: Optional[int] = field(default=None, metadata={"min": 1})
+    """Stage A iterations (default: from the preset and --schedule)."""
+    iters_b: Optional[int] = field(default=None, metadata={"min": 0})
+    """Stage B iterations (default: from the preset and --schedule)."""
+    iters_c: Optional[int] = field(default=None, metadata={"min": 0})
+    """Stage C iterations (default: from the preset and --schedule)."""
+    threads: int = field(default=0, metadata={"min": 0})
+    """CPU threads (0: all cores)."""
+
+    def schedule_factor(self) -> float:
+        return self.schedule if self.schedule is not None else (0.25 if self.preset == "cpu" else 1.0)
 
 
 #: TrainConfig fields counted in iterations, scaled together by ``--schedule``
@@ -53,12 +64,14 @@ def scaled_schedule(tcfg, factor: float):
     if factor == 1.0:
         return tcfg
     if not 0 < factor <= 4:
-        raise ValueError(f"--schedule must be in (0, 4], got {factor}")
+        raise ValueError(f"--schedule {factor}: must be > 0 and <= 4")
     p = PRESETS[tcfg.preset]
     return dataclasses.replace(tcfg, **{k: max(1, round(p[k] * factor)) for k in _SCHEDULE_FIELDS})
 
 
 def run_demo(cfg: DemoConfig) -> int:
+    import dataclasses
+
     from dpges.data.dataset import load_dataset
     from dpges.data.synth import SynthConfig, generate_scene
     from dpges.eval.evaluate import EvalConfig, evaluate, format_summary
@@ -79,8 +92,14 @@ def run_demo(cfg: DemoConfig) -> int:
           f"{data.train[0].camera.width}x{data.train[0].camera.height}, {len(data.points)} initial points")
     resume = (run_dir / "config.json").exists()
     print(f"[2/3] training ({cfg.preset} preset){' — resuming' if resume else ''} into {run_dir} ...", flush=True)
-    summary = train(scaled_schedule(TrainConfig(data=scene_dir, out=run_dir, preset=cfg.preset, seed=cfg.seed,
-                                                resume=resume), cfg.schedule))
+    tcfg = scaled_schedule(TrainConfig(data=scene_dir, out=run_dir, preset=cfg.preset, seed=cfg.seed, resume=resume,
+                                       threads=cfg.threads), cfg.schedule_factor())
+    overrides = {k: getattr(cfg, k) for k in ("iters_a", "iters_b", "iters_c") if getattr(cfg, k) is not None}
+    if overrides and not resume:
+        tcfg = dataclasses.replace(tcfg, **overrides)
+    elif overrides:  # a resumed demo keeps the run's schedule (dpges train --resume would refuse a change)
+        print("      (--iters-* ignored: resuming the run in " f"{run_dir} with its own schedule)")
+    summary = train(tcfg)
     if not summary["finished"]:
         print(f"training stopped; run `dpges demo --out-dir {out}` again to resume")
         return 130

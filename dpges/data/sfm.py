@@ -40,7 +40,7 @@ class ColmapConfig:
     mapping, undistortion to PINHOLE). Writes OUT_DIR/images + OUT_DIR/sparse/0, a COLMAP scene
     that `dpges train` reads."""
 
-    images_dir: Path
+    images_dir: Path = field(metadata={"exists": True})
     """Folder of input photos (.jpg/.png/...; sub-folders are included, names keep their path)."""
     out_dir: Path
     """Output scene folder (created): images/ (undistorted), sparse/0/, distorted/ (database, raw model)."""
@@ -51,11 +51,11 @@ class ColmapConfig:
     """COLMAP camera model to estimate; distortion is removed at the end either way."""
     single_camera: bool = True
     """All photos share one camera (same lens and zoom); turn off for mixed sources."""
-    max_image_size: int = 3200
+    max_image_size: int = field(default=3200, metadata={"min": 64, "max": 100_000})
     """Photos larger than this (longest side, pixels) are downscaled for feature extraction only."""
-    num_threads: int = -1
+    num_threads: int = field(default=-1, metadata={"min": -1})
     """CPU threads for extraction, matching, mapping and undistortion (-1 = all cores)."""
-    seed: int = 0
+    seed: int = field(default=0, metadata={"min": 0, "max": 2**31 - 1})
     """Seed of COLMAP's random number generator (RANSAC, initial pair), for repeatable runs."""
     overwrite: bool = False
     """Replace an existing OUT_DIR/images and sparse/ (distorted/ is scratch space, always rewritten)."""

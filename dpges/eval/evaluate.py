@@ -13,7 +13,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -24,15 +24,15 @@ class EvalConfig:
     """Render a trained run's test views with the differentiable renderer and write
     RUN/eval/metrics.json plus renders, ground truth and error images."""
 
-    run_dir: Path
+    run_dir: Path = field(metadata={"exists": True})
     """A training run folder (with model.ply and config.json), or a model.ply with --data."""
-    data: Optional[Path] = None
+    data: Optional[Path] = field(default=None, metadata={"exists": True})
     """Dataset folder (default: the one the run was trained on)."""
     lpips: bool = True
     """Compute LPIPS (VGG and AlexNet) when the weights are cached."""
     save_images: bool = True
     """Write renders/, gt/ and error/ PNGs."""
-    max_views: int = 0
+    max_views: int = field(default=0, metadata={"min": 0})
     """Evaluate only the first N test views (0: all)."""
     renderer: Literal["dpges", "gl"] = "dpges"
     """dpges: the differentiable renderer (float images, clamped); gl: the real-time OpenGL
@@ -58,11 +58,14 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
 
     cfg.validate()
     opened = open_model(cfg.run_dir)
+    from dpges.atomic import check_writable
+
+    check_writable(opened.path.parent / "eval")  # eval writes RUN/eval: fail before rendering
     ply, run_cfg, model = opened.path, opened.run_config, opened.model
     data_path = cfg.data or run_cfg.get("data")
     if data_path is None:
         raise FileNotFoundError(f"no dataset known for {cfg.run_dir}: pass --data DATASET_FOLDER")
-    data = opened.dataset(data_path)
+    data = opened.dataset(cfg.data)
     views = data.test[: cfg.max_views] if cfg.max_views > 0 else data.test
     if not views:
         raise ValueError(f"{data_path} has no test views to evaluate")

@@ -49,7 +49,11 @@ class OpenedModel:
         path = data or self.run_config.get("data")
         if path is None:
             return None
-        from dpges.data.dataset import load_dataset
+        from dpges.data.dataset import DatasetError, load_dataset
+
+        if data is None and not Path(path).exists():
+            raise DatasetError(f"the run's dataset {path} (from its config.json) is not there; pass --data "
+                               "DATASET_FOLDER (the same scene, moved)")
 
         cfg = self.run_config
         return load_dataset(path, downscale=int(cfg.get("downscale") or 1), background=cfg.get("background"),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -131,24 +131,24 @@ class RenderConfig:
     cameras, or along an orbit around them, to PNG frames, a GIF or an MP4.  --renderer gl
     uses the real-time OpenGL renderer (headless EGL), dpges the differentiable one."""
 
-    model: Path
+    model: Path = field(metadata={"exists": True})
     """model.ply or a training run folder."""
     out: Path
     """Output: a folder for PNG frames (no extension), or a .gif / .mp4 file."""
     cameras: Literal["orbit", "test", "train"] = "orbit"
     """Which cameras: an orbit around the scene, or the dataset's test/train views."""
-    data: Optional[Path] = None
+    data: Optional[Path] = field(default=None, metadata={"exists": True})
     """Dataset folder for the cameras (default: the one the run was trained on; an orbit around
     the model when there is none)."""
-    frames: int = 60
+    frames: int = field(default=60, metadata={"min": 1, "max": 100_000})
     """Number of orbit frames."""
-    fps: int = 20
+    fps: int = field(default=20, metadata={"min": 1, "max": 240})
     """Frame rate of GIF/MP4 output."""
     renderer: Literal["dpges", "gl"] = "dpges"
     """dpges: the differentiable training renderer (C++ on CPU); gl: the real-time OpenGL renderer."""
-    width: int = 800
+    width: int = field(default=800, metadata={"min": 1, "max": 16384})
     """Image width of an orbit made without a dataset."""
-    height: int = 600
+    height: int = field(default=600, metadata={"min": 1, "max": 16384})
     """Image height of an orbit made without a dataset."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation of the dpges renderer."""
@@ -183,7 +183,7 @@ def render_cameras(cfg: RenderConfig, opened) -> tuple[list, tuple]:
         centre, radius = model_bounds(opened.model)
         bg = bg or (0.0, 0.0, 0.0)
         return model_orbit(centre, radius, cfg.frames, cfg.width, cfg.height, background=bg), bg
-    data = opened.dataset(data_path)
+    data = opened.dataset(cfg.data)
     views = data.test if cfg.cameras == "test" else data.train
     if not views:
         raise ValueError(f"{data_path} has no {cfg.cameras} views")
@@ -216,7 +216,11 @@ def run_render(cfg: RenderConfig) -> int:
 
     from .model import open_model
 
+    from dpges.atomic import check_writable
+
     cfg.validate()
+    out = Path(cfg.out)
+    check_writable(out if out.suffix == "" else out.parent)  # before any frame is rendered
     opened = open_model(cfg.model)
     cams, bg = render_cameras(cfg, opened)
     draw = frame_renderer(opened, cfg.renderer, cfg.backend)
@@ -225,13 +229,20 @@ def run_render(cfg: RenderConfig) -> int:
     if out.suffix.lower() in (".gif", ".mp4"):
         import imageio.v3 as iio
 
+        import os
+
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-        if out.suffix.lower() == ".gif":
-            iio.imwrite(tmp, np.stack(frames), duration=1000.0 / cfg.fps, loop=0)
-        else:
-            iio.imwrite(tmp, np.stack(frames), fps=cfg.fps)
-        tmp.replace(out)
+        # the writers pick the format from the suffix, so the temp name keeps it; the pid in the
+        # name lets the next run's clean-up tell a dead writer's leftover from a live one
+        tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp{out.suffix}")
+        try:
+            if out.suffix.lower() == ".gif":
+                iio.imwrite(tmp, np.stack(frames), duration=1000.0 / cfg.fps, loop=0)
+            else:
+                iio.imwrite(tmp, np.stack(frames), fps=cfg.fps)
+            tmp.replace(out)
+        finally:
+            tmp.unlink(missing_ok=True)
     else:
         out.mkdir(parents=True, exist_ok=True)
         for cam, f in zip(cams, frames):

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -109,13 +109,13 @@ class ViewConfig:
     The overlay shows the counts, resolution, mode, K, w and the GPU frame time
     (GL_TIME_ELAPSED per pass). Needs a display: use `xvfb-run dpges view ...` without one."""
 
-    model: Path
+    model: Path = field(metadata={"exists": True})
     """model.ply or a training run folder."""
     width: int = 1280
     """Window width in pixels."""
     height: int = 720
     """Window height in pixels."""
-    data: Optional[Path] = None
+    data: Optional[Path] = field(default=None, metadata={"exists": True})
     """Dataset folder for the start camera (default: the one the run was trained on; an orbit
     camera around the model when there is none)."""
     mode: Literal["all", "surfels", "gaussians", "layer", "transmittance", "depth", "layers"] = "all"

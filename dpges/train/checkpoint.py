@@ -36,7 +36,9 @@ def load_checkpoint(path: Path) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # truncated or foreign file
-        raise CheckpointError(f"checkpoint {path} is unreadable ({exc}); delete it to restart that stage") from exc
+        why = str(exc).split(". ")[0].strip() or type(exc).__name__
+        raise CheckpointError(f"checkpoint {path} is unreadable ({why}); delete it to restart that stage from "
+                              "its beginning, then resume") from exc
 
 
 def rng_state() -> dict:

@@ -41,7 +41,7 @@ PRESETS: dict[str, dict] = {
                 init_points=20_000, cap_a=25_000,
                 densify_until_a=3_000, eps_recompute_at=1_000, split_every=1_000, add_every=500,
                 prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),
-    "tiny": dict(iters_a=120, iters_b=120, iters_c=120, budget=4_000, checkpoint_every=60,
+    "tiny": dict(iters_a=400, iters_b=120, iters_c=150, budget=4_000, checkpoint_every=60,
                  init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
                  prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),
@@ -69,7 +69,7 @@ class TrainConfig:
     DP-GES with depth peeling).  Writes OUT/config.json, checkpoints, model.ply and a JSON-lines
     log; --resume continues an interrupted run."""
 
-    data: Path
+    data: Path = field(metadata={"exists": True})
     """Dataset folder (NeRF-Synthetic transforms_*.json, or COLMAP images/ + sparse/0)."""
     out: Path
     """Output folder of the run."""

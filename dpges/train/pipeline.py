@@ -198,7 +198,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     from dpges.data.dataset import load_dataset
     from dpges.scene.ply import save_ply
 
-    from dpges.atomic import remove_stale_temps
+    from dpges.atomic import check_writable, remove_stale_temps
 
     out = Path(cfg.out)
     cfg.validate()
@@ -218,6 +218,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     ckdir = out / "checkpoints"
     ckdir.mkdir(exist_ok=True)
     for folder in (out, ckdir):
+        check_writable(folder)  # a read-only or full place fails now, not at the first checkpoint
         remove_stale_temps(folder)
     _check_dataset(out, data, resume=cfg.resume)
     saved = config_to_dict(rcfg)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ class ExportWebConfig:
     its shaders and the model in the compact web format, streamed surfels first.  Serve the
     folder with any static web server (e.g. `python -m http.server -d OUT_DIR`)."""
 
-    model: Path
+    model: Path = field(metadata={"exists": True})
     """model.ply or a training run folder."""
     out_dir: Path
     """Folder to write the site to (created; files of an earlier export are replaced)."""

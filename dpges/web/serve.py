@@ -30,7 +30,7 @@ import stat
 import sys
 import threading
 import urllib.parse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
@@ -54,9 +54,9 @@ class ServeConfig:
     model can be requested: nothing else beside the model is reachable.
     """
 
-    model: Path
+    model: Path = field(metadata={"exists": True})
     """model.ply, a model.dpweb web-format file, or a training output folder (its model.ply)."""
-    port: int = 8080
+    port: int = field(default=8080, metadata={"min": 0, "max": 65535})
     """TCP port to listen on; 0 picks any free port."""
     host: str = "127.0.0.1"
     """Address to listen on. Anything but loopback (e.g. 0.0.0.0) makes the model reachable from the network."""
