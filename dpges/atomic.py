@@ -47,7 +47,8 @@ def atomic_open(path: str | os.PathLike, *, temp_prefix: str | None = None) -> I
         raise
 
 
-#: temp names written by atomic_open: ``.<name>.<pid>.<8 hex>.tmp``
+#: temp names written by atomic_open (``.<name>.<pid>.<8 hex>.tmp``) and by writers that need the
+#: real suffix (``.<stem>.<pid>.tmp.<ext>``, dpges render's GIF/MP4)
 _TEMP_RE = None
 
 
@@ -58,7 +59,7 @@ def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
 
     global _TEMP_RE
     if _TEMP_RE is None:
-        _TEMP_RE = re.compile(r"^\..+\.(\d+)\.[0-9a-f]{8}\.tmp$")
+        _TEMP_RE = re.compile(r"^\..+\.(\d+)(?:\.[0-9a-f]{8}\.tmp|\.tmp\.[A-Za-z0-9]+)$")
     removed = []
     try:
         entries = list(Path(folder).iterdir())

@@ -593,3 +593,15 @@ def test_kill_9_in_each_stage_then_resume_is_byte_identical(world, reference_mod
     _, err = p.communicate(timeout=600)
     assert p.returncode == 0, err[-2000:]
     assert (out / "model.ply").read_bytes() == reference_model
+
+
+def test_stale_temp_files_of_dead_writers_are_removed(tmp_path):
+    from dpges.atomic import remove_stale_temps
+
+    dead = [".config.json.999999999.deadbeef.tmp", ".orbit.999999999.tmp.gif"]
+    live = [".model.ply.1.0badf00d.tmp"]  # pid 1 (init) is alive: still being written
+    keep = ["model.ply", "notes.tmp", ".hidden"]
+    for n in dead + live + keep:
+        (tmp_path / n).write_text("x")
+    assert sorted(p.name for p in remove_stale_temps(tmp_path)) == sorted(dead)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(live + keep)

@@ -234,6 +234,9 @@ def run_render(cfg: RenderConfig) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         # the writers pick the format from the suffix, so the temp name keeps it; the pid in the
         # name lets the next run's clean-up tell a dead writer's leftover from a live one
+        from dpges.atomic import remove_stale_temps
+
+        remove_stale_temps(out.parent)
         tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp{out.suffix}")
         try:
             if out.suffix.lower() == ".gif":
