@@ -605,3 +605,24 @@ def test_stale_temp_files_of_dead_writers_are_removed(tmp_path):
         (tmp_path / n).write_text("x")
     assert sorted(p.name for p in remove_stale_temps(tmp_path)) == sorted(dead)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(live + keep)
+
+
+def test_debug_flag_shows_the_traceback(world):
+    from dpges.cli import main
+
+    for argv in (["--debug", "eval", world["ply_garbage"], "--data", world["scene"]],
+                 ["eval", world["ply_garbage"], "--data", world["scene"], "--debug"]):
+        with pytest.raises(ValueError, match="garbage.ply"):
+            main([str(a) for a in argv])
+
+
+def test_an_unexpected_exception_is_reported_as_a_bug_in_one_line(world, monkeypatch):
+    import dpges.render.offline as offline
+
+    def boom(cfg):
+        raise KeyError("surprise")
+
+    monkeypatch.setattr(offline, "run_render", boom)
+    r = dpges("render", world["run"], world["tmp"] / "bug.gif")
+    line = assert_clean_failure(r, "internal error", "--debug")
+    assert "KeyError" in line

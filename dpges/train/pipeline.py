@@ -299,6 +299,9 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     summary = {"out": str(out), "stages": stages_info, "finished": "C" in results}
     if "C" in results:
         model = results["C"]
+        if model.num_surfels + model.num_gaussians == 0:
+            raise TrainingError(f"training left no primitive in {out} (every surfel and Gaussian was pruned); "
+                                "check the images and cameras, or train longer (--iters-a) with a larger --budget")
         save_ply(out / "model.ply", model)
         summary.update(n_surfels=model.num_surfels, n_gaussians=model.num_gaussians,
                        model_mb=(out / "model.ply").stat().st_size / 1e6)
