@@ -82,15 +82,20 @@ def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
 
 def check_writable(folder: str | os.PathLike) -> None:
     """Raise the OSError a write into ``folder`` would meet (read-only, permissions, a file in
-    the way), before any work is done; the folder is created if missing (and its parents)."""
+    the way), before any work is done.  Nothing is created: a missing folder is probed in its
+    nearest existing parent (where it would be created)."""
     import tempfile
 
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise NotADirectoryError(20, "Not a directory", str(folder))
-    folder.mkdir(parents=True, exist_ok=True)
+    probe = folder
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise NotADirectoryError(20, "Not a directory", str(probe))
     try:
-        with tempfile.TemporaryFile(dir=folder, prefix=".dpges-probe."):
+        with tempfile.TemporaryFile(dir=probe, prefix=".dpges-probe."):
             pass
     except OSError as exc:
         raise type(exc)(exc.errno, exc.strerror, str(folder)) from None

@@ -55,14 +55,14 @@ def range_text(meta: Any) -> str:
     return " and ".join(parts)
 
 
-def check_value(name: str, value: Any, meta: Any, *, label: str | None = None) -> None:
+def check_value(name: str, value: Any, meta: Any, *, label: str | None = None, paths: bool = True) -> None:
     """Raise :class:`OptionError` if ``value`` breaks the range in ``meta`` (or is a non-finite float)."""
     import math
 
     if value is None or isinstance(value, bool):
         return
     label = label or option_name(name)
-    if meta.get("exists") and not Path(value).expanduser().exists():
+    if paths and meta.get("exists") and not Path(value).expanduser().exists():
         raise OptionError(f"{label} {value}: no such file or folder; check the path")
     values = value if isinstance(value, (tuple, list)) else (value,)
     for v in values:
@@ -76,20 +76,22 @@ def check_value(name: str, value: Any, meta: Any, *, label: str | None = None) -
             raise OptionError(f"{label} {_fmt(value)}: must be {range_text(meta)}")
 
 
-def validate_config(cfg: Any) -> None:
+def validate_config(cfg: Any, *, paths: bool = True) -> None:
     """Check every field of ``cfg`` against its range metadata, then ``cfg.check()`` if defined.
 
     Raises :class:`OptionError` naming the first bad option.  Runs before any data is loaded
-    or any file is written (``dpges.cli.main`` calls it), so a bad option never costs work."""
+    or any file is written (``dpges.cli.main`` calls it), so a bad option never costs work.
+    ``paths=False`` skips the input-path (``exists``) checks and ``check()``: ranges only."""
     for f in dataclasses.fields(cfg):
         if f.init and not f.name.startswith("_"):
             positional = f.metadata.get("positional") or (
                 f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
-            check_value(f.name, getattr(cfg, f.name), f.metadata, label=f.name.upper() if positional else None)
+            check_value(f.name, getattr(cfg, f.name), f.metadata, label=f.name.upper() if positional else None,
+                        paths=paths)
     # cross-field rules: ``check`` (raises OptionError), or an older ``validate`` whose
     # ValueErrors (SynthError, ...) are usage errors too
     check = getattr(cfg, "check", None) or getattr(cfg, "validate", None)
-    if callable(check):
+    if paths and callable(check):
         try:
             check()
         except OptionError:

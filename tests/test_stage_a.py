@@ -219,7 +219,8 @@ def test_schedule_rule(tmp_path):
     assert cpu.densify_at(400, True)
     # tiny: no reset the opacities could not recover from (within 200 iterations of the end).
     tiny = StageASchedule.from_config(TrainConfig(data=tmp_path, out=tmp_path, preset="tiny").resolve(True))
-    assert tiny.reset_interval == 18 and not any(tiny.reset_at(i, True) for i in range(1, 121))
+    assert tiny.total == 400 and tiny.reset_interval == 60
+    assert not any(tiny.reset_at(i, True) for i in range(tiny.total - 200, tiny.total + 1))
 
 
 def test_depth_to_normal_tilted_plane():

@@ -380,7 +380,7 @@ def _one_clean_line(r: subprocess.CompletedProcess) -> str:
 def test_missing_model_is_one_line(runs):
     results, _ = runs
     line = _one_clean_line(results["missing"])
-    assert "missing.ply does not exist" in line
+    assert "missing.ply: no such file" in line
 
 
 def test_no_display_says_how_to_run_headless(runs):

@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     except OptionError as exc:  # a usage error, like argparse's own: exit 2 before any work
         if debug:
             raise
-        parser.exit(2, f"dpges {ns.command}: error: {exc}\n")
+        print(f"dpges {ns.command}: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as exc:
         print("dpges: interrupted", file=sys.stderr)
         return errors.exit_code(exc)

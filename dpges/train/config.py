@@ -168,12 +168,13 @@ class TrainConfig:
         if values["lambda_scale"] is None:
             values["lambda_scale"] = 1e-5 if (bounded is None or bounded) else 5e-5
         cfg = TrainConfig(**values)
-        cfg.validate()
+        cfg.validate(paths=False)
         return cfg
 
-    def validate(self) -> None:
-        """Every option in its range (field metadata) and the cross-field rules of ``check``."""
-        validate_config(self)
+    def validate(self, paths: bool = True) -> None:
+        """Every option in its range (field metadata) and, with ``paths``, the input paths and the
+        cross-field rules of ``check``."""
+        validate_config(self, paths=paths)
 
     def check(self) -> None:
         if self.background is not None:
