@@ -389,9 +389,9 @@ def test_colmap_robust_name_matching(tmp_path):
 
 def test_colmap_distorted_model_needs_undistortion(tmp_path):
     write_colmap_scene(tmp_path / "c", model="SIMPLE_RADIAL", params=[30.0, 16.0, 12.0, 0.05], n=9)
-    with pytest.raises(DatasetError, match=r"SIMPLE_RADIAL with lens distortion.*undistort=True"):
-        load_dataset(tmp_path / "c")
-    scene = load_dataset(tmp_path / "c", undistort=tmp_path / "und")
+    with pytest.raises(DatasetError, match=r"SIMPLE_RADIAL with lens distortion.*--undistort never.*--undistort auto"):
+        load_dataset(tmp_path / "c", undistort="never")
+    scene = load_dataset(tmp_path / "c", undistort_dir=tmp_path / "und")
     assert scene.root == tmp_path / "und" and (tmp_path / "und" / "sparse" / "0").is_dir()
     c = scene.train[0].camera
     assert scene.train[0].image_path.parent == tmp_path / "und" / "images"

@@ -149,10 +149,16 @@ def test_dpges_colmap_on_synthetic_scene_views(tmp_path, capsys):
     registered, total, points, reproj = int(m[1]), int(m[2]), int(m[3]), float(m[4])
     assert total == 10 and registered >= 8
     assert points >= 100 and reproj < 1.0
+    # which photos were dropped: printed, and listed in dropped.txt
+    dropped = (out / "dropped.txt").read_text().split()
+    assert len(dropped) == total - registered
+    assert ("dropped: none" in printed) == (registered == total)
+    assert all(n in printed for n in dropped)
 
     # The result is a COLMAP scene that the reader loads (PINHOLE after undistortion).
     scene = load_dataset(out, test_every=0)
     assert scene.kind == "colmap" and len(scene.train) == registered and len(scene.points) == points
+    assert not (out / "undistorted").exists()  # already PINHOLE: no further step
     # The cameras are 4 units from the scene centre.
     _check_alignment(scene, truth, rms_max=0.08, max_max=0.2, rot_max_deg=2.0)
     names = [v.camera.image_name for v in scene.train]

@@ -4,8 +4,9 @@
   name and every ``test_every``-th (index % n == 0) is a test view (3DGS/LLFF ``llffhold``).
 * PINHOLE and SIMPLE_PINHOLE cameras are used as they are (COLMAP's pixel convention is ours:
   OpenCV axes, pixel centres at integer + 0.5). Distortion models with all distortion
-  parameters zero count as pinhole. Others need undistortion (``pycolmap.undistort_images``),
-  done on request into a separate folder.
+  parameters zero count as pinhole. Others (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV, the
+  fisheye models, ...) are undistorted automatically into a cached copy
+  (:mod:`dpges.data.undistort`) unless ``undistort="never"``.
 * Intrinsics are scaled to the size of the image files actually on disk (``images_N``), then
   by ``1 / downscale`` when the images are resampled in memory.
 * Initial points: ``points3D`` with their colours.
@@ -14,7 +15,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ import numpy as np
 import PIL.Image  # noqa: F401
 
 from .camera import Camera
-from .dataset import DatasetError, SceneData, View, scene_extent
+from .dataset import DatasetError, SceneData, scene_extent, split_views
 from .images import IMAGE_EXTENSIONS, ImageReadError, image_size
 
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -53,15 +53,56 @@ def find_sparse_model(root: Path) -> Path:
     )
 
 
+def unknown_camera_models(model_dir: Path) -> tuple[Path, list[str]] | None:
+    """``(cameras file, unknown model names or ids)`` when the model names camera models pycolmap
+    does not know (read from cameras.txt, or the model ids of cameras.bin), else None."""
+    import struct
+
+    pycolmap = import_pycolmap()
+    known = {k: int(v) for k, v in pycolmap.CameraModelId.__members__.items() if k != "INVALID"}
+    txt, binf = model_dir / "cameras.txt", model_dir / "cameras.bin"
+    if txt.is_file():
+        bad = []
+        for line in txt.read_text(errors="replace").splitlines():
+            parts = line.split()
+            if parts and not parts[0].startswith("#") and len(parts) > 1 and parts[1] not in known:
+                bad.append(parts[1])
+        return (txt, sorted(set(bad))) if bad else None
+    if binf.is_file():
+        nparams = {v: len(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId(v), 1.0, 2, 2).params)
+                   for v in known.values()}
+        data = binf.read_bytes()
+        try:
+            (n,), off = struct.unpack_from("<Q", data, 0), 8
+            for _ in range(n):
+                _cid, mid = struct.unpack_from("<ii", data, off)
+                if mid not in nparams:
+                    return binf, [f"id {mid}"]
+                off += 8 + 16 + 8 * nparams[mid]
+        except struct.error:
+            return None
+    return None
+
+
 def read_reconstruction(model_dir: Path) -> Any:
     pycolmap = import_pycolmap()
     try:
-        return pycolmap.Reconstruction(str(model_dir))
+        rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises ValueError/RuntimeError with its C++ check text
+        unknown = unknown_camera_models(model_dir)
+        if unknown is not None:
+            known = [k for k in pycolmap.CameraModelId.__members__ if k != "INVALID"]
+            raise DatasetError(f"{unknown[0]}: unknown camera model {', '.join(unknown[1])}; COLMAP's models are "
+                               f"{', '.join(known)}") from None
         raise DatasetError(
             f"cannot read the COLMAP model in {model_dir}: {e}. The files may be truncated or from an "
             f"incompatible writer; re-export them (`colmap model_converter`) or re-run SfM."
         ) from None
+    spherical = sorted({c.model.name for c in rec.cameras.values() if c.is_spherical()})
+    if spherical:
+        raise DatasetError(f"{model_dir}: camera model(s) {', '.join(spherical)} are spherical (360-degree) and cannot "
+                           f"be undistorted to pinhole images; use perspective photos or cut the panoramas into views")
+    return rec
 
 
 def _is_effectively_pinhole(cam: Any) -> bool:
@@ -114,39 +155,9 @@ def match_image_names(names: list[str], folder: Path) -> dict[str, Path]:
         raise DatasetError(
             f"{len(missing)} of {len(names)} images of the COLMAP model are missing in {folder}: {shown}. "
             f"The folder has {len(index)} image file(s){' (e.g. ' + ', '.join(have) + ')' if have else ''}; "
-            f"pass the right folder with images=... or copy the missing files."
+            f"pass the right folder with --images NAME or copy the missing files."
         )
     return found
-
-
-def undistorted_copy(root: Path, model_dir: Path, image_dir: Path, out: Path) -> Path:
-    """Undistort the scene to PINHOLE with pycolmap into ``out`` (``out/images`` +
-    ``out/sparse/0``) unless a complete copy is already there; returns ``out``."""
-    if (out / "sparse" / "0").is_dir() and (out / "images").is_dir():
-        return out
-    pycolmap = import_pycolmap()
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        tmp.mkdir(parents=True)
-        pycolmap.undistort_images(str(tmp), str(model_dir), str(image_dir), output_type="COLMAP")
-    except Exception as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise DatasetError(f"undistorting {root} into {out} failed: {e}; pass undistort=<a writable folder>") from None
-    flat = tmp / "sparse"
-    (tmp / "sparse0").mkdir()
-    for f in flat.iterdir():
-        f.rename(tmp / "sparse0" / f.name)
-    flat.rmdir()
-    (tmp / "sparse").mkdir()
-    (tmp / "sparse0").rename(tmp / "sparse" / "0")
-    shutil.rmtree(tmp / "stereo", ignore_errors=True)
-    for f in tmp.glob("run-colmap-*.sh"):
-        f.unlink()
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)  # one rename: a crash leaves either no copy or a whole one
-    return out
 
 
 def _image_folder(root: Path, images: str | None, downscale: int) -> tuple[Path, int]:
@@ -154,7 +165,9 @@ def _image_folder(root: Path, images: str | None, downscale: int) -> tuple[Path,
     if images is not None:
         folder = root / images
         if not folder.is_dir():
-            raise DatasetError(f"image folder {folder} does not exist; images=... names a folder inside {root}")
+            others = sorted(p.name for p in root.glob("images*") if p.is_dir())
+            raise DatasetError(f"image folder {folder} does not exist; --images names a folder inside {root}"
+                               f"{' (found ' + ', '.join(others) + ')' if others else ''}")
         return folder, downscale
     if downscale > 1 and (root / f"images_{downscale}").is_dir():
         return root / f"images_{downscale}", 1
@@ -162,8 +175,21 @@ def _image_folder(root: Path, images: str | None, downscale: int) -> tuple[Path,
     if not folder.is_dir():
         others = sorted(p.name for p in root.glob("images*") if p.is_dir())
         raise DatasetError(f"COLMAP scene {root} has no images/ folder"
-                           f"{'; found ' + ', '.join(others) + ' (pass images=NAME)' if others else ''}")
+                           f"{'; found ' + ', '.join(others) + ' (pass --images NAME)' if others else ''}")
     return folder, downscale
+
+
+def _undistort_mode(undistort: bool | str | Path, undistort_dir: str | Path | None) -> tuple[str, Path | None]:
+    """``(auto|never, folder or None)``; True/False and a path are the older spellings."""
+    if undistort is True:
+        return "auto", None if undistort_dir is None else Path(undistort_dir)
+    if undistort is False:
+        return "never", None
+    if isinstance(undistort, str) and undistort in ("auto", "never"):
+        return undistort, None if undistort_dir is None else Path(undistort_dir)
+    if isinstance(undistort, (str, Path)):
+        return "auto", Path(undistort)
+    raise DatasetError(f"undistort must be 'auto' or 'never', got {undistort!r}")
 
 
 def read_colmap(
@@ -174,46 +200,56 @@ def read_colmap(
     image_cache_mb: float,
     images: str | None,
     test_every: int,
-    undistort: bool | str | Path,
+    undistort: bool | str | Path = "auto",
+    undistort_dir: str | Path | None = None,
 ) -> SceneData:
     """Read a COLMAP scene folder; see the module docstring for the conventions."""
     if isinstance(test_every, bool) or not isinstance(test_every, (int, np.integer)) or test_every < 0:
         raise DatasetError(f"test_every must be an integer >= 0 (0 = no test split), got {test_every!r}")
+    mode, und_dir = _undistort_mode(undistort, undistort_dir)
     model_dir = find_sparse_model(root)
     rec = read_reconstruction(model_dir)
     folder, resample = _image_folder(root, images, downscale)
-
-    distorted = sorted({c.model.name for c in rec.cameras.values() if not _is_effectively_pinhole(c)})
-    if distorted:
-        if not undistort:
-            raise DatasetError(
-                f"{model_dir} uses camera model(s) {', '.join(distorted)} with lens distortion, which dpges does "
-                f"not model. Load with undistort=True (writes {root / 'undistorted'}), or run "
-                f"pycolmap.undistort_images(OUT, '{model_dir}', '{root / 'images'}') and move OUT/sparse/* to "
-                f"OUT/sparse/0. Supported as is: {', '.join(PINHOLE_MODELS)}."
-            )
-        if folder != root / "images":
-            raise DatasetError(f"undistortion needs the full-resolution images/ folder the model was made from, "
-                               f"not {folder.name}; drop images=... and use downscale instead")
-        out = root / "undistorted" if undistort is True else Path(undistort)
-        und = undistorted_copy(root, model_dir, folder, out)
-        return read_colmap(und, downscale=downscale, background=background, image_cache_mb=image_cache_mb,
-                           images=None, test_every=test_every, undistort=False)
 
     regs = [im for im in rec.images.values() if im.has_pose]
     if not regs:
         raise DatasetError(f"{model_dir} has no registered images (no poses); re-run SfM")
     regs.sort(key=lambda im: im.name)
     files = match_image_names([im.name for im in regs], folder)
+    sizes: dict[str, tuple[int, int]] = {}
+    for im in regs:
+        try:
+            sizes[im.name] = image_size(files[im.name])
+        except ImageReadError as e:
+            raise DatasetError(str(e)) from None
+
+    distorted = sorted({rec.cameras[im.camera_id].model.name for im in regs
+                        if not _is_effectively_pinhole(rec.cameras[im.camera_id])})
+    if distorted:
+        if mode == "never":
+            raise DatasetError(
+                f"{model_dir} uses camera model(s) {', '.join(distorted)} with lens distortion, which dpges does "
+                f"not model, and --undistort never was given; use --undistort auto (writes an undistorted copy "
+                f"to {root / 'undistorted'}, or to --undistort-dir). Supported as is: {', '.join(PINHOLE_MODELS)}."
+            )
+        from .undistort import default_cache_dir, fingerprint, model_files, prepare_for_undistortion, undistorted_scene
+
+        prepared = prepare_for_undistortion(rec, files, folder, sizes)
+        fp = fingerprint(model_files(model_dir), files, {"model_dir": str(model_dir.resolve()),
+                                                         "image_folder": str(folder.resolve())})
+        dest = und_dir if und_dir is not None else default_cache_dir(root, folder)
+        und = undistorted_scene(prepared, folder, dest, fp, what=str(root))
+        scene = read_colmap(und, downscale=resample, background=background, image_cache_mb=image_cache_mb,
+                            images="images", test_every=test_every, undistort="never")
+        if rec.num_points3D() and len(scene.points) != rec.num_points3D():  # pragma: no cover - pycolmap keeps them
+            raise DatasetError(f"{und}: the undistorted model lost 3D points; delete {und} and load again")
+        return scene
 
     views_all: list[tuple[Camera, Path]] = []
     for im in regs:
         c = rec.cameras[im.camera_id]
         path = files[im.name]
-        try:
-            w_disk, h_disk = image_size(path)
-        except ImageReadError as e:
-            raise DatasetError(str(e)) from None
+        w_disk, h_disk = sizes[im.name]
         sx, sy = w_disk / c.width, h_disk / c.height
         if abs(sx - sy) > 1.0 / min(w_disk, h_disk) + 1e-9:
             raise DatasetError(
@@ -238,15 +274,7 @@ def read_colmap(
             cam = cam.resized(max(1, round(w_disk / resample)), max(1, round(h_disk / resample)))
         views_all.append((cam, path))
 
-    train: list[View] = []
-    test: list[View] = []
-    for k, (cam, path) in enumerate(views_all):
-        split = test if test_every > 0 and k % test_every == 0 else train
-        split.append(View(camera=cam, image_path=path, index=len(split)))
-    if not train:
-        raise DatasetError(f"{root}: the train split is empty ({len(views_all)} registered image(s), every "
-                           f"{test_every}th is test); use test_every=0 or register more images")
-
+    train, test = split_views(views_all, test_every, root)
     if rec.num_points3D() == 0:
         raise DatasetError(f"{model_dir} has no 3D points to initialise from; re-run SfM (triangulation failed)")
     pts = sorted(rec.points3D.items())  # by point id: a stable order across reads

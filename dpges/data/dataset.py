@@ -42,6 +42,9 @@ class View:
     """Optional (H, W) float32 ``.npy`` view-space depth (0 = empty), e.g. from ``dpges synth``."""
     normal_path: Path | None = None
     """Optional (H, W, 3) float32 ``.npy`` world-space unit normals."""
+    mask_path: Path | None = None
+    """Optional mask image (Nerfstudio ``mask_path``): 0 = not part of the scene. It multiplies the
+    image's alpha, so masked pixels are trained (and scored) as the background colour."""
 
     @property
     def name(self) -> str:
@@ -84,13 +87,15 @@ class SceneData:
         def load() -> np.ndarray:
             try:
                 rgba = read_rgba_uint8(view.image_path)
+                if view.mask_path is not None:
+                    rgba = apply_mask(rgba, view.mask_path)
             except ImageReadError as e:
                 raise DatasetError(str(e)) from None
             if rgba.shape[:2] == (cam.height, cam.width):
                 return rgba  # cached as uint8: 4 bytes per pixel
             return resample_premultiplied(premultiply(rgba), cam.width, cam.height)
 
-        arr = self._cache.get((str(view.image_path), cam.width, cam.height), load)
+        arr = self._cache.get((str(view.image_path), str(view.mask_path), cam.width, cam.height), load)
         return premultiply(arr) if arr.dtype == np.uint8 else arr
 
     def image(self, view: View) -> torch.Tensor:
@@ -135,6 +140,19 @@ class SceneData:
             f"points={len(self.points)}, background={self.background}, bounded={self.bounded}, "
             f"scene_extent={self.scene_extent:.4f})"
         )
+
+
+def apply_mask(rgba: np.ndarray, mask_path: Path) -> np.ndarray:
+    """(H, W, 4) uint8 with alpha multiplied by the mask file (grey; any mode is converted).
+    The mask must have the image's size."""
+    m = read_rgba_uint8(mask_path)
+    if m.shape[:2] != rgba.shape[:2]:
+        raise DatasetError(f"mask {mask_path} is {m.shape[1]}x{m.shape[0]} but its image is "
+                           f"{rgba.shape[1]}x{rgba.shape[0]}; masks must have the image's size")
+    grey = m[..., :3].max(-1).astype(np.uint16)  # white = keep
+    out = rgba.copy()
+    out[..., 3] = (out[..., 3].astype(np.uint16) * grey // 255).astype(np.uint8)
+    return out
 
 
 def _load_npy(path: Path, ndim: int) -> np.ndarray:
@@ -188,32 +206,62 @@ def parse_background(background: str | Sequence[float] | None, default: str) -> 
     return bg  # type: ignore[return-value]
 
 
+def split_views(views: Sequence[tuple[Camera, Path]], test_every: int, root: Path) -> tuple[list[View], list[View]]:
+    """Train/test split of views sorted by name: every ``test_every``-th (index % n == 0) is a test
+    view (3DGS/LLFF ``llffhold``); 0 puts every view in train. Raises when train would be empty."""
+    if isinstance(test_every, bool) or not isinstance(test_every, (int, np.integer)) or test_every < 0:
+        raise DatasetError(f"test_every must be an integer >= 0 (0 = no test split), got {test_every!r}")
+    train: list[View] = []
+    test: list[View] = []
+    for k, (cam, path) in enumerate(views):
+        split = test if test_every > 0 and k % test_every == 0 else train
+        split.append(View(camera=cam, image_path=path, index=len(split)))
+    if not train:
+        raise DatasetError(f"{root}: the train split is empty ({len(views)} view(s), every {test_every}th is test); "
+                           f"use --test-every 0 or add more images")
+    return train, test
+
+
+#: what each layout is recognised by, in the order they are tried (for the error message)
+LAYOUTS = (
+    ("nerf_synthetic", "transforms_train.json (NeRF-Synthetic / Blender)"),
+    ("colmap", "sparse/0/ or sparse/ with cameras.bin|txt, images.bin|txt, points3D.bin|txt (COLMAP / 3DGS)"),
+    ("llff", "poses_bounds.npy with images/ (LLFF)"),
+    ("nerfstudio", "transforms.json (Nerfstudio / instant-ngp)"),
+)
+
+
+def _has_colmap_model(root: Path) -> bool:
+    return any((d / f"cameras.{ext}").is_file() for d in (root / "sparse" / "0", root / "sparse") for ext in ("bin", "txt"))
+
+
 def detect_layout(root: Path) -> str:
-    """``"nerf_synthetic"`` if ``transforms_train.json`` is there, ``"colmap"`` if a sparse
-    model is (``sparse/0`` or ``sparse/`` with cameras.bin|txt); otherwise DatasetError."""
+    """The scene layout of ``root``: ``"nerf_synthetic"``, ``"colmap"``, ``"llff"`` or
+    ``"nerfstudio"`` (tried in that order, see :data:`LAYOUTS`); otherwise DatasetError naming
+    what was looked for and what is there."""
     if not root.exists():
         raise DatasetError(f"dataset folder does not exist: {root}")
     if not root.is_dir():
         raise DatasetError(f"dataset path is not a folder: {root}; pass the scene folder")
     if (root / "transforms_train.json").exists():
         return "nerf_synthetic"
-    sparse = root / "sparse"
-    if sparse.is_dir():
+    if _has_colmap_model(root):
         return "colmap"
+    if (root / "poses_bounds.npy").is_file():
+        return "llff"
+    if (root / "transforms.json").is_file():
+        return "nerfstudio"
+    if (root / "sparse").is_dir():
+        return "colmap"  # an empty or broken sparse/: the COLMAP reader says what is missing
     entries = sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())
     shown = ", ".join(entries[:20]) + (f", ... ({len(entries)} entries)" if len(entries) > 20 else "")
     hint = ""
-    if (root / "transforms.json").exists():
-        hint = (" It has a single transforms.json (instant-ngp style); split it into "
-                "transforms_train.json and transforms_test.json.")
-    elif any(root.glob("transforms_*.json")):
+    if any(root.glob("transforms_*.json")):
         hint = " It has transforms_*.json files but no transforms_train.json."
     elif (root / "images").is_dir():
-        hint = f" It has images/ but no sparse model: run `dpges colmap {root / 'images'} OUT_DIR` first."
-    raise DatasetError(
-        f"cannot tell the layout of {root}: expected transforms_train.json (NeRF-Synthetic) or "
-        f"sparse/0/ with cameras.bin|txt (COLMAP).{hint} Found: {shown or 'an empty folder'}"
-    )
+        hint = f" It has images/ but no camera poses: run `dpges colmap {root / 'images'} OUT_DIR` first."
+    looked = "; ".join(desc for _, desc in LAYOUTS)
+    raise DatasetError(f"cannot tell the layout of {root}: looked for {looked}.{hint} Found: {shown or 'an empty folder'}")
 
 
 def load_dataset(
@@ -226,37 +274,52 @@ def load_dataset(
     image_cache_mb: float = 2048,
     images: str | None = None,
     test_every: int = 8,
-    undistort: bool | str | Path = False,
+    undistort: bool | str | Path = "auto",
+    undistort_dir: str | Path | None = None,
+    resolution: int = -1,
+    quiet: bool = False,
 ) -> SceneData:
-    """Load a NeRF-Synthetic or COLMAP scene (layout auto-detected).
+    """Load a NeRF-Synthetic, COLMAP, LLFF or Nerfstudio scene (layout auto-detected).
 
     Args:
         path: the scene folder.
         downscale: integer factor; images are served at ``round(W / downscale)``. COLMAP scenes
             use ``images_<downscale>/`` when it exists (and ``images`` is not given).
         background: ``"white"``, ``"black"``, ``"gray"`` or 3 floats; None = dataset default
-            (white for NeRF-Synthetic, black for COLMAP).
-        num_random_points: NeRF-Synthetic without ``points3d.ply``: size of the random cloud.
+            (white for NeRF-Synthetic, black for real captures).
+        num_random_points: scenes without a point cloud (NeRF-Synthetic without ``points3d.ply``,
+            LLFF, Nerfstudio without ``ply_file_path``): size of the random initial cloud.
         seed: seed of that random cloud.
         image_cache_mb: memory budget of the decoded-image LRU cache.
-        images: COLMAP image folder name inside the scene (e.g. ``"images_4"``).
-        test_every: COLMAP: every n-th image (sorted by name, index % n == 0) is a test view
-            (3DGS/LLFF ``llffhold = 8``); 0 puts every image in train.
-        undistort: COLMAP with distorted camera models: False raises; True writes an undistorted
-            copy to ``<scene>/undistorted`` (reused afterwards); a path writes it there.
+        images: image folder name inside the scene (e.g. ``"images_4"``; COLMAP and LLFF).
+        test_every: real captures: every n-th image (sorted by name, index % n == 0) is a test
+            view (3DGS/LLFF ``llffhold = 8``); 0 puts every image in train. NeRF-Synthetic has
+            its own test split.
+        undistort: distorted cameras: ``"auto"`` undistorts them into a cached copy
+            (:mod:`dpges.data.undistort`), ``"never"`` raises. (True/False/a folder: older spellings.)
+        undistort_dir: where the undistorted copy goes (default ``<scene>/undistorted``).
+        resolution: 3DGS's ``-r``: 1, 2, 4 or 8 divide the image size (like ``downscale``);
+            -1 (default) keeps it but caps images wider than 1600 px to 1600 px width; a value
+            >= 16 is a target width (see :mod:`dpges.data.resolution`).
+        quiet: no message when the 1.6k width cap applies.
     """
+    from .resolution import apply_resolution, check_resolution
+
     root = Path(path).expanduser()
     if isinstance(downscale, bool) or not isinstance(downscale, (int, np.integer)) or downscale < 1:
         raise DatasetError(f"downscale must be an integer >= 1, got {downscale!r}")
     if image_cache_mb < 0:
         raise DatasetError(f"image_cache_mb must be >= 0, got {image_cache_mb}")
+    check_resolution(resolution)
+    if resolution in (2, 4, 8):  # a factor: the readers divide (and pick images_N folders)
+        downscale, resolution = int(downscale) * int(resolution), 1
     kind = detect_layout(root)
     if kind == "nerf_synthetic":
         from .nerf_synthetic import read_nerf_synthetic
 
         if images is not None:
-            raise DatasetError(f"{root} is a NeRF-Synthetic scene; the `images` option is for COLMAP scenes only")
-        return read_nerf_synthetic(
+            raise DatasetError(f"{root} is a NeRF-Synthetic scene; --images is for COLMAP and LLFF scenes only")
+        scene = read_nerf_synthetic(
             root,
             downscale=int(downscale),
             background=parse_background(background, "white"),
@@ -264,14 +327,33 @@ def load_dataset(
             seed=seed,
             image_cache_mb=image_cache_mb,
         )
-    from .colmap_reader import read_colmap
+    elif kind == "colmap":
+        from .colmap_reader import read_colmap
 
-    return read_colmap(
-        root,
-        downscale=int(downscale),
-        background=parse_background(background, "black"),
-        image_cache_mb=image_cache_mb,
-        images=images,
-        test_every=test_every,
-        undistort=undistort,
-    )
+        scene = read_colmap(
+            root,
+            downscale=int(downscale),
+            background=parse_background(background, "black"),
+            image_cache_mb=image_cache_mb,
+            images=images,
+            test_every=test_every,
+            undistort=undistort,
+            undistort_dir=undistort_dir,
+        )
+    elif kind == "llff":
+        from .llff_reader import read_llff
+
+        scene = read_llff(root, downscale=int(downscale), background=parse_background(background, "black"),
+                          image_cache_mb=image_cache_mb, images=images, test_every=test_every,
+                          num_random_points=num_random_points, seed=seed)
+    else:
+        from .nerfstudio_reader import read_nerfstudio
+
+        if images is not None:
+            raise DatasetError(f"{root} is a Nerfstudio scene (transforms.json names its image files); "
+                               f"--images is for COLMAP and LLFF scenes only")
+        scene = read_nerfstudio(root, downscale=int(downscale), background=parse_background(background, "black"),
+                                image_cache_mb=image_cache_mb, test_every=test_every, undistort=undistort,
+                                undistort_dir=undistort_dir, num_random_points=num_random_points, seed=seed)
+    apply_resolution(scene, resolution, quiet=quiet)
+    return scene

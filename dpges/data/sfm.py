@@ -10,8 +10,10 @@ Pipeline (pycolmap, COLMAP's own library, all on the CPU):
 4. Undistortion to PINHOLE (``pycolmap.undistort_images``).
 
 Output: ``OUT_DIR/images`` + ``OUT_DIR/sparse/0`` (undistorted, PINHOLE), which
-:func:`dpges.data.load_dataset` reads; ``OUT_DIR/distorted`` keeps the database and the model
-before undistortion (as 3DGS's ``convert.py`` does).
+:func:`dpges.data.load_dataset` reads with no further step; ``OUT_DIR/distorted`` keeps the
+database and the model before undistortion (as 3DGS's ``convert.py`` does);
+``OUT_DIR/dropped.txt`` lists the photos that did not register (also printed: how many
+registered, and which were dropped).
 """
 
 from __future__ import annotations
@@ -87,8 +89,12 @@ class SfmResult:
             f"wrote {self.out_dir}/images and {self.out_dir}/sparse/0 (PINHOLE)",
         ]
         if self.unregistered:
-            shown = ", ".join(self.unregistered[:10]) + (" ..." if len(self.unregistered) > 10 else "")
-            lines.append(f"not registered ({len(self.unregistered)}): {shown}")
+            n = len(self.unregistered)
+            shown = ", ".join(self.unregistered[:20]) + (f", ... (all {n} in {self.out_dir / 'dropped.txt'})"
+                                                         if n > 20 else "")
+            lines.append(f"dropped ({n} not registered, not in the scene): {shown}")
+        else:
+            lines.append("dropped: none (every photo registered)")
         return "\n".join(lines)
 
 
@@ -292,6 +298,10 @@ def reconstruct(cfg: ColmapConfig) -> SfmResult:
         seconds["undistortion"] = time.perf_counter() - t
 
     registered = {im.name for im in best.images.values() if im.has_pose}
+    dropped = [n for n in names if n not in registered]
+    from dpges.atomic import atomic_write_bytes
+
+    atomic_write_bytes(out_dir / "dropped.txt", "".join(f"{n}\n" for n in dropped).encode())
     return SfmResult(
         out_dir=out_dir,
         num_images=len(names),
@@ -299,7 +309,7 @@ def reconstruct(cfg: ColmapConfig) -> SfmResult:
         num_points=best.num_points3D(),
         mean_reprojection_error=float(best.compute_mean_reprojection_error()),
         mean_track_length=float(best.compute_mean_track_length()),
-        unregistered=[n for n in names if n not in registered],
+        unregistered=dropped,
         matcher=matcher,
         seconds=seconds,
     )

@@ -13,7 +13,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -39,6 +39,18 @@ class EvalConfig:
     renderer, scored on its 8-bit images as GES's gl_eval does."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation of the dpges renderer."""
+    images: Optional[str] = None
+    """Image folder inside the scene, e.g. images_4 (default: the run's, from its config.json)."""
+    resolution: Optional[int] = field(default=None, metadata={"min": -1})
+    """As 3DGS's -r: 1, 2, 4, 8, a target width >= 16, or -1 (default: the run's)."""
+    test_every: Optional[int] = field(default=None, metadata={"min": 0})
+    """Every N-th image is a test view (default: the run's; 8 when unknown)."""
+    background: Optional[str] = None
+    """Background colour: white, black or gray (default: the run's)."""
+    undistort: Optional[Literal["auto", "never"]] = None
+    """Distorted cameras: auto (undistorted copy) or never (default: the run's)."""
+    undistort_dir: Optional[Path] = None
+    """Folder of the undistorted copy (default: the run's)."""
 
     def validate(self) -> None:
         if self.max_views < 0:
@@ -62,7 +74,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     data_path = cfg.data or run_cfg.get("data")
     if data_path is None:
         raise FileNotFoundError(f"no dataset known for {cfg.run_dir}: pass --data DATASET_FOLDER")
-    data = opened.dataset(data_path)
+    data = opened.dataset(data_path, overrides=cfg)
     views = data.test[: cfg.max_views] if cfg.max_views > 0 else data.test
     if not views:
         raise ValueError(f"{data_path} has no test views to evaluate")

@@ -43,17 +43,18 @@ class OpenedModel:
     settings_source: str = "file"
     """Where the settings came from: file, GES file, config.json, defaults."""
 
-    def dataset(self, data=None):
+    def dataset(self, data=None, overrides=None):
         """The run's dataset (or ``data``, a folder that overrides it) loaded as the run loaded it
-        (its downscale and background; no initial points), or None when neither is known."""
+        (the reader options saved in its config.json: downscale, background, images, resolution,
+        test_every, undistort; ``overrides``, a config or dict, replaces those it sets), with no
+        initial points; None when no dataset is known."""
         path = data or self.run_config.get("data")
         if path is None:
             return None
         from dpges.data.dataset import load_dataset
+        from dpges.data.reader_options import reader_options
 
-        cfg = self.run_config
-        return load_dataset(path, downscale=int(cfg.get("downscale") or 1), background=cfg.get("background"),
-                            num_random_points=0)
+        return load_dataset(path, num_random_points=0, **reader_options(self.run_config, overrides))
 
     def describe(self) -> str:
         m, s = self.model, self.settings

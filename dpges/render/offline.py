@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -152,6 +152,18 @@ class RenderConfig:
     """Image height of an orbit made without a dataset."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation of the dpges renderer."""
+    images: Optional[str] = None
+    """Image folder inside the scene, e.g. images_4 (default: the run's, from its config.json)."""
+    resolution: Optional[int] = field(default=None, metadata={"min": -1})
+    """As 3DGS's -r: 1, 2, 4, 8, a target width >= 16, or -1 (default: the run's)."""
+    test_every: Optional[int] = field(default=None, metadata={"min": 0})
+    """Every N-th image is a test view (default: the run's; 8 when unknown)."""
+    background: Optional[str] = None
+    """Background colour: white, black or gray (default: the run's)."""
+    undistort: Optional[Literal["auto", "never"]] = None
+    """Distorted cameras: auto (undistorted copy) or never (default: the run's)."""
+    undistort_dir: Optional[Path] = None
+    """Folder of the undistorted copy (default: the run's)."""
 
     def validate(self) -> None:
         for name, lo in (("frames", 1), ("fps", 1), ("width", 1), ("height", 1)):
@@ -177,13 +189,17 @@ def render_cameras(cfg: RenderConfig, opened) -> tuple[list, tuple]:
     run_cfg = opened.run_config
     data_path = cfg.data or run_cfg.get("data")
     bg = opened.settings.background
+    if cfg.background is not None:
+        from dpges.data.dataset import parse_background
+
+        bg = parse_background(cfg.background, "black")
     if data_path is None or (cfg.data is None and not Path(data_path).exists() and cfg.cameras == "orbit"):
         if cfg.cameras != "orbit":
             raise FileNotFoundError(f"--cameras {cfg.cameras} needs the dataset: pass --data DATASET_FOLDER")
         centre, radius = model_bounds(opened.model)
         bg = bg or (0.0, 0.0, 0.0)
         return model_orbit(centre, radius, cfg.frames, cfg.width, cfg.height, background=bg), bg
-    data = opened.dataset(data_path)
+    data = opened.dataset(data_path, overrides=cfg)
     views = data.test if cfg.cameras == "test" else data.train
     if not views:
         raise ValueError(f"{data_path} has no {cfg.cameras} views")

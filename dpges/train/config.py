@@ -83,6 +83,21 @@ class TrainConfig:
     """Divide image sizes by this factor when loading."""
     background: Optional[str] = None
     """Background colour: white or black (default: the dataset's, white for NeRF-Synthetic)."""
+    # -- reader options (saved in config.json; eval/render of the run load the data the same way)
+    images: Optional[str] = None
+    """Image folder inside the scene, e.g. images_4 (COLMAP/LLFF; default: images, or images_N for
+    --resolution N when it exists)."""
+    resolution: int = field(default=-1, metadata={"min": -1})
+    """As 3DGS's -r: 1, 2, 4, 8 divide the image size; a value >= 16 is a target width; -1 = full
+    size, but photos wider than 1600 px are scaled to 1600 px width (with a message)."""
+    test_every: int = field(default=8, metadata={"min": 0})
+    """Real captures: every N-th image (sorted by name) is a test view (LLFF/3DGS llffhold); 0 =
+    train on every image (a final model)."""
+    undistort: Literal["auto", "never"] = "auto"
+    """Distorted cameras (SIMPLE_RADIAL, OPENCV, fisheye ...): auto = undistort once with COLMAP's
+    undistorter into a cached copy; never = refuse them."""
+    undistort_dir: Optional[Path] = None
+    """Where the undistorted copy goes (default: SCENE/undistorted)."""
     iters_a: Optional[int] = field(default=None, metadata={"min": 1})
     """Stage A (2DGS) iterations (default: preset)."""
     iters_b: Optional[int] = field(default=None, metadata={"min": 0})
@@ -183,5 +198,13 @@ class TrainConfig:
                 parse_background(self.background, "white")
             except DatasetError as exc:
                 raise OptionError(f"--background {self.background}: {exc}") from None
+        if self.resolution != -1:
+            from dpges.data.dataset import DatasetError
+            from dpges.data.resolution import check_resolution
+
+            try:
+                check_resolution(self.resolution)
+            except DatasetError as exc:
+                raise OptionError(str(exc)) from None
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise OptionError(f"OUT {self.out} is a file, not a folder; choose a folder for the run")

@@ -29,6 +29,8 @@ from dpges.configs import config_to_dict
 
 from dpges.atomic import atomic_write_json
 
+from dpges.data.reader_options import reader_options
+
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .common import Progress, RunLog
 from .config import TrainConfig
@@ -128,8 +130,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     pre = cfg.resolve()
-    data = load_dataset(cfg.data, downscale=cfg.downscale, background=cfg.background,
-                        num_random_points=pre.init_points, seed=cfg.seed)
+    data = load_dataset(cfg.data, num_random_points=pre.init_points, seed=cfg.seed, **reader_options(cfg))
     rcfg = cfg.resolve(bounded=data.bounded)
     device = pick_device(rcfg.device)
     out.mkdir(parents=True, exist_ok=True)
