@@ -51,8 +51,12 @@ class OpenedModel:
         path = data or self.run_config.get("data")
         if path is None:
             return None
-        from dpges.data.dataset import load_dataset
+        from dpges.data.dataset import DatasetError, load_dataset
         from dpges.data.reader_options import reader_options
+
+        if data is None and not Path(path).exists():
+            raise DatasetError(f"the run's dataset {path} (from its config.json) is not there; pass --data "
+                               "DATASET_FOLDER (the same scene, moved)")
 
         return load_dataset(path, num_random_points=0, **reader_options(self.run_config, overrides))
 
