@@ -29,6 +29,8 @@ from dpges.configs import config_to_dict, given_options, option_name
 
 from dpges.atomic import atomic_write_json
 
+from dpges.data.reader_options import reader_options
+
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .common import Progress, RunLog
 from .config import TrainConfig
@@ -210,8 +212,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     pre = cfg.resolve()
     _check_settings(pre)
     device = pick_device(pre.device)
-    data = load_dataset(cfg.data, downscale=cfg.downscale, background=cfg.background,
-                        num_random_points=pre.init_points, seed=cfg.seed)
+    data = load_dataset(cfg.data, num_random_points=pre.init_points, seed=cfg.seed, **reader_options(cfg))
     _check_data_limits(data, cfg)
     rcfg = cfg.resolve(bounded=data.bounded)
     out.mkdir(parents=True, exist_ok=True)
@@ -322,8 +323,9 @@ def _check_data_limits(data, cfg: TrainConfig) -> None:
         raise DatasetError(f"{data.root}: the dataset has no training views")
     small = min(min(v.camera.width, v.camera.height) for v in data.views)
     if small < MIN_IMAGE_SIDE:
-        raise DatasetError(f"--downscale {cfg.downscale} leaves images of {small} px on their short side in "
-                           f"{data.root} (at least {MIN_IMAGE_SIDE} needed); use a smaller --downscale")
+        raise DatasetError(f"--downscale {cfg.downscale} / --resolution {cfg.resolution} leave images of {small} px on "
+                           f"their short side in {data.root} (at least {MIN_IMAGE_SIDE} needed); use a smaller "
+                           f"--downscale or a larger --resolution width")
 
 
 def run_train(cfg: TrainConfig) -> int:
