@@ -4,13 +4,14 @@
 #   g++              compiles the C++ kernels on first use (torch.utils.cpp_extension)
 #   xvfb             a virtual X display: `xvfb-run dpges view ...` without a screen, and the viewer's tests
 #   xauth            needed by xvfb-run
+#   libusb-1.0-0     loaded by the open3d-cpu wheel at import (`dpges mesh`, `dpges bench geometry`)
 # With --test, also what the test suite uses:
 #   glslang-tools    Khronos' GLSL compiler: checks the shaders as GL 3.3 and GLSL ES 3.00 (WebGL2)
 #   chromium         the browser viewer's tests (WebGL2 on SwiftShader, driven by Playwright with
 #                    this executable: no browser is ever downloaded)
 # As root this installs them with apt-get; otherwise it prints the command to run.
 set -euo pipefail
-pkgs=(libegl1 libgl1 g++ xvfb xauth)
+pkgs=(libegl1 libgl1 g++ xvfb xauth libusb-1.0-0)
 for arg in "$@"; do
   case "$arg" in
     --test) pkgs+=(glslang-tools chromium) ;;

@@ -132,7 +132,14 @@ class TrainConfig:
     lambda_t: float = field(default=0.08, metadata={"min": 0})
     """Weight of L_t (transmittance)."""
     geo: bool = False
-    """Add the geometry regulariser L_geo (depth/normal against the cached stage-A maps)."""
+    """Add the geometry regulariser L_geo = λ_sd L_sd + λ_sn L_sn + λ_sdn L_sdn in stage C: the surfels'
+    blended depth D_s and normal N_s against the stage-A 2DGS maps, and N_s against V(D_s) (METHOD.md §7)."""
+    lambda_sd: float = field(default=0.1, metadata={"min": 0})
+    """--geo: weight λ4 of L_sd = mean |D_s − D_r| (depth against the stage-A depth)."""
+    lambda_sn: float = field(default=0.05, metadata={"min": 0})
+    """--geo: weight λ5 of L_sn = mean (1 − N_s·N_r) (normal against the stage-A normal)."""
+    lambda_sdn: float = field(default=0.05, metadata={"min": 0})
+    """--geo: weight λ6 of L_sdn = mean (1 − N_s·V(D_s)) (normal against the normal of its own depth)."""
     sh_degree: Optional[int] = field(default=None, metadata={"min": 0, "max": 3})
     """Maximum SH degree (default: preset)."""
     checkpoint_every: Optional[int] = field(default=None, metadata={"min": 1})

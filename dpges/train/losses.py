@@ -7,13 +7,14 @@ L = L_rgb + λ1 L_s + λ2 L_scale + λ3 L_t (+ L_geo)
 * L_scale = mean_i exp((s̃_u + s̃_v)/2) = mean_i sqrt(s_u s_v) over surfels.
 * L_t     = (1/HW) Σ_x M(x) (1 − T_K(x))²,  M = 1[n_layers ≥ 2].
 * Geometry (optional, METHOD.md §7 reconstruction): L_sd = mean |D_s − D_r|, L_sn = mean(1 − N_s·N_r),
-  L_sdn = mean(1 − N_s·V(D_s)) over pixels with 1 − T_K > 0.5.
+  L_sdn = mean(1 − N_s·V(D_s)) over pixels with 1 − T_K > 0.5; L_geo = λ4 L_sd + λ5 L_sn + λ6 L_sdn.
 """
 
 from __future__ import annotations
 
 import torch
 
+from dpges.kernels.geometry import depth_to_normal
 from dpges.kernels.ssim import ssim
 
 
@@ -59,3 +60,23 @@ def geometry_losses(depth: torch.Tensor, normal: torch.Tensor, t_last: torch.Ten
         "sn": ((1.0 - (n_unit * normal_ref).sum(-1)) * v).sum() / n,
         "sdn": ((1.0 - (n_unit * depth_normal).sum(-1)) * v).sum() / n,
     }
+
+
+def geo_loss(depth: torch.Tensor, normal: torch.Tensor, t_last: torch.Tensor, depth_ref: torch.Tensor,
+             normal_ref: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor,
+             weights: tuple[float, float, float]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """L_geo = λ4 L_sd + λ5 L_sn + λ6 L_sdn (METHOD.md §7, §12-A20).
+
+    Args:
+        depth: (H,W) D_s = Σ A_k T_{k−1} D_k / max(1 − T_K, 1e-6) (the peel's ``depth`` map).
+        normal: (H,W,3) N_s = Σ A_k T_{k−1} n_k, world space, facing the camera (the peel's ``normal``).
+        t_last: (H,W) T_K (detached inside: it only selects the pixels).
+        depth_ref, normal_ref: (H,W), (H,W,3) the stage-A 2DGS maps D_r, N_r (0 where empty).
+        viewmat: (4,4) world->camera.  K: (3,3).  weights: (λ4, λ5, λ6).
+    Returns:
+        (L_geo, {"sd", "sn", "sdn"}); V(D_s) = :func:`~dpges.kernels.geometry.depth_to_normal`,
+        differentiable in D_s (its 1-pixel border is 0 and adds a constant only).
+    """
+    parts = geometry_losses(depth, normal, t_last, depth_ref, normal_ref, depth_to_normal(depth, viewmat, K))
+    l4, l5, l6 = weights
+    return l4 * parts["sd"] + l5 * parts["sn"] + l6 * parts["sdn"], parts

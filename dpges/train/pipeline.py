@@ -77,15 +77,16 @@ def _make_stage(name: str, cfg: TrainConfig, data, device, results: dict):
 
     a = results["A"]
     gaussians = results["B"] if cfg.gaussian_init == "mcmc" else a.leftovers
-    return StageC(cfg, data, device, surfels=a.surfels, gaussians=gaussians)
+    return StageC(cfg, data, device, surfels=a.surfels, gaussians=gaussians, geo_ref=(a.depth_ref, a.normal_ref))
 
 
-def _empty_stage(name: str, cfg, data, device):
+def _empty_stage(name: str, cfg, data, device, results: dict):
     """A stage object to load a checkpoint into (stage C is built from its own state)."""
     if name == "C":
         from .stage_c import StageC
 
-        return StageC(cfg, data, device)
+        a = results["A"]
+        return StageC(cfg, data, device, geo_ref=(a.depth_ref, a.normal_ref))
     return _make_stage(name, cfg, data, device, {})
 
 
@@ -156,7 +157,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
                 info = stages_info.setdefault(name, {"done": False, "iterations": 0, "seconds": 0.0})
                 if ck.exists():
                     sd = load_checkpoint(ck)
-                    stage = _empty_stage(name, rcfg, data, device) if name == "C" else _make_stage(
+                    stage = _empty_stage(name, rcfg, data, device, results) if name == "C" else _make_stage(
                         name, rcfg, data, device, results)
                     stage.load_state_dict(sd["state"])
                     set_rng_state(sd["rng"])
@@ -185,7 +186,8 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
                         it = stage.iteration
                         shown = {k: fields[k] for k in ("loss", "psnr", "n_surfels", "n_gaussians") if k in fields}
                         bar.update(1, **shown)
-                        events = set(fields) - {"loss", "psnr", "n_surfels", "n_gaussians", "l_rgb", "l_s", "l_t"}
+                        events = set(fields) - {"loss", "psnr", "n_surfels", "n_gaussians", "l_rgb", "l_s", "l_t",
+                                                 "l_sd", "l_sn", "l_sdn"}
                         if it % rcfg.log_every == 0 or events or it == stage.total:
                             log.write(stage=name, iter=it, **fields)
                         if it % rcfg.checkpoint_every == 0 and it < stage.total:

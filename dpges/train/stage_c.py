@@ -48,7 +48,7 @@ from .config import TrainConfig
 from .convert import to_colour_model
 from .densify import (TrainingError, additions_per_call, new_gaussians_at, prune_gaussians_by_score, prune_surfels,
                       sample_error_pixels, split_large_gaussians)
-from .losses import l1, rgb_loss, surfel_scale_loss, transmittance_loss
+from .losses import geo_loss, l1, rgb_loss, surfel_scale_loss, transmittance_loss
 from .optim import ParamStore
 
 
@@ -67,8 +67,9 @@ class StageC:
     name = "C"
 
     def __init__(self, cfg: TrainConfig, data, device: torch.device, surfels: SurfelSet | None = None,
-                 gaussians: GaussianSet | None = None):
+                 gaussians: GaussianSet | None = None, geo_ref: tuple[dict, dict] | None = None):
         self.cfg, self.data, self.device = cfg, data, torch.device(device)
+        self.geo_ref = self._check_geo_ref(geo_ref) if cfg.geo else None
         self.total = int(cfg.iters_c)
         self.lr_scale = float(cfg.lr_scale_c if cfg.lr_scale_c is not None else 1.0)
         self.iteration = 0
@@ -88,6 +89,21 @@ class StageC:
             self._setup(surfels, gaussians)
 
     # -- set-up ----------------------------------------------------------------------------
+    def _check_geo_ref(self, geo_ref) -> tuple[dict, dict]:
+        """cfg.geo: the stage-A maps (train view index -> (H,W) depth, (H,W,3) normal), one per view."""
+        if geo_ref is None or geo_ref[0] is None or geo_ref[1] is None:
+            raise TrainingError("--geo: stage A left no reference depth/normal maps (its result was saved by a run "
+                                "without --geo); start a new run with --geo")
+        depth, normal = geo_ref
+        for view in self.data.train:
+            cam = view.camera
+            d, n = depth.get(view.index), normal.get(view.index)
+            if d is None or n is None or tuple(d.shape) != (cam.height, cam.width) or \
+                    tuple(n.shape) != (cam.height, cam.width, 3):
+                raise TrainingError(f"--geo: the stage-A reference maps do not match training view {view.index} "
+                                    f"({cam.width}x{cam.height}); start a new run with --geo")
+        return depth, normal
+
     def _setup(self, surfels: SurfelSet, gaussians: GaussianSet) -> None:
         cfg = self.cfg
         if len(surfels) == 0:
@@ -139,16 +155,16 @@ class StageC:
     def gaussian_params(self) -> GaussianParams:
         return GaussianSet.from_tensors(self.store.prefix("g"), opacity_activation="linear").activated()
 
-    def options(self, *, return_score: bool = False) -> RenderOptions:
+    def options(self, *, return_score: bool = False, return_maps: bool = False) -> RenderOptions:
         c = self.cfg
         return RenderOptions(num_layers=c.num_layers, w=c.rim_weight, trans_grad=c.trans_grad,
-                             return_score=return_score, return_maps=False, backend=c.backend)
+                             return_score=return_score, return_maps=return_maps, backend=c.backend)
 
-    def render(self, camera, *, return_score: bool = False):
+    def render(self, camera, *, return_score: bool = False, return_maps: bool = False):
         viewmat = camera.viewmat(self.device)
         K = camera.K_tensor(self.device)
         return render_dpges(self.surfel_params(), self.gaussian_params(), viewmat, K, camera.width, camera.height,
-                            self.background, self.options(return_score=return_score))
+                            self.background, self.options(return_score=return_score, return_maps=return_maps))
 
     # -- one iteration -----------------------------------------------------------------------
     def step(self) -> dict:
@@ -158,12 +174,22 @@ class StageC:
         view = self.data.train[self.sampler.next()]
         gt = self.data.image(view).to(self.device)
         track = bool(self.cfg.contrib_prune) and j < self.contrib_until
-        out = self.render(view.camera, return_score=track)
+        geo = self.geo_ref is not None
+        out = self.render(view.camera, return_score=track, return_maps=geo)
         l_rgb = rgb_loss(out.color, gt)
         l_s = l1(out.peel.color, gt)
         l_scale = surfel_scale_loss(store["s.log_scales"])
         l_t = transmittance_loss(out.peel.trans[..., -1], out.peel.n_layers)
         loss = l_rgb + cfg.lambda_s * l_s + cfg.lambda_scale * l_scale + cfg.lambda_t * l_t
+        geo_fields = {}
+        if geo:
+            cam = view.camera
+            l_geo, parts = geo_loss(out.peel.depth, out.peel.normal, out.peel.trans[..., -1],
+                                    self.geo_ref[0][view.index].to(self.device),
+                                    self.geo_ref[1][view.index].to(self.device), cam.viewmat(self.device),
+                                    cam.K_tensor(self.device), (cfg.lambda_sd, cfg.lambda_sn, cfg.lambda_sdn))
+            loss = loss + l_geo
+            geo_fields = {f"l_{k}": v.item() for k, v in parts.items()}
         if not torch.isfinite(loss):
             raise TrainingError(f"stage C: the loss became {loss.item()} at iteration {j}; "
                                 "the last checkpoint is kept — resume with a lower learning rate or report the data")
@@ -182,6 +208,7 @@ class StageC:
         fields = {"loss": loss.item(), "l_rgb": l_rgb.item(), "l_s": l_s.item(), "l_t": l_t.item(),
                   "psnr": psnr_of(out.color, gt), "n_surfels": int(store["s.means"].shape[0]),
                   "n_gaussians": int(store["g.means"].shape[0])}
+        fields.update(geo_fields)
         fields.update(events)
         return fields
 
