@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "serve": ("dpges.web.serve", "ServeConfig", "run_serve", "serve the WebGL2 browser viewer for a model"),
     "export-web": ("dpges.web.export", "ExportWebConfig", "run_export_web",
                    "write a static browser-viewer site for a model (compact web format)"),
+    "mesh": ("dpges.render.mesh", "MeshConfig", "run_mesh",
+             "extract a triangle mesh from a trained model (TSDF fusion of the surfel depth, Open3D)"),
     "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (fps, kernels, train-lego)"),
     "fetch-weights": ("dpges.eval.lpips_weights", "FetchWeightsConfig", "run_fetch_weights",
                       "fetch LPIPS backbone weights (AlexNet, VGG16) into the cache"),

@@ -124,6 +124,53 @@ def model_bounds(model: Model) -> tuple[np.ndarray, float]:
 
 OUTPUT_KINDS = {".gif": "GIF", ".mp4": "MP4", "": "PNG folder"}
 
+#: ``--maps`` names (Fig. 14 of the paper: the surfel / Gaussian decomposition).
+MAP_KINDS = ("rgb", "depth", "normal", "surfels", "gaussians", "transmittance")
+
+#: A pixel has surfel depth / normal where the surfels cover it: 1 - T_K > this (as L_geo, METHOD.md §7).
+COVERED = 0.5
+
+
+def render_maps(out) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The ``--maps`` of one RenderOutput (rendered with ``return_maps``): name -> (readable uint8
+    image (H,W,3), raw float32 array).
+
+    * rgb: C; surfels: C_s / (1 + W_G); gaussians: C_G / (1 + W_G) (they sum to C, W_s = 1);
+    * transmittance: image T_K (grey), raw T_0..T_K (H,W,K+1);
+    * depth: D_s where 1 - T_K > 0.5, else 0 (raw); image grey, near bright, scaled between the
+      1st and 99th percentiles of the covered pixels, black where uncovered;
+    * normal: unit N_s (world) where covered, else 0 (raw); image (n + 1) / 2, white where uncovered.
+    """
+    p, sp = out.peel, out.splat
+    norm = (1.0 + sp.weight)[..., None]
+    res = {"rgb": out.color, "surfels": p.color / norm, "gaussians": sp.color / norm}
+    maps = {k: (to_uint8(v), v.detach().float().cpu().numpy()) for k, v in res.items()}
+    T = p.trans.detach().float().cpu().numpy()
+    t_last = T[..., -1]
+    maps["transmittance"] = (np.repeat(to_uint8(torch.from_numpy(t_last))[..., None], 3, -1), T)
+    cov = (1.0 - t_last) > COVERED
+    d = np.where(cov, p.depth.detach().float().cpu().numpy(), 0.0).astype(np.float32)
+    img = np.zeros(d.shape, dtype=np.float32)
+    if cov.any():
+        lo, hi = np.percentile(d[cov], [1, 99])
+        img = np.where(cov, 1.0 - np.clip((d - lo) / max(hi - lo, 1e-12), 0, 1) * 0.8, 0.0)
+    maps["depth"] = (np.repeat((img * 255 + 0.5).astype(np.uint8)[..., None], 3, -1), d)
+    n = torch.nn.functional.normalize(p.normal.detach().float(), dim=-1).cpu().numpy()
+    n = np.where(cov[..., None], n, 0.0).astype(np.float32)
+    nimg = np.where(cov[..., None], (n + 1) * 0.5, 1.0)
+    maps["normal"] = ((np.clip(nimg, 0, 1) * 255 + 0.5).astype(np.uint8), n)
+    return maps
+
+
+def save_npy(path: Path, arr: np.ndarray) -> None:
+    import io
+
+    from dpges.atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
 
 @dataclass
 class RenderConfig:
@@ -152,6 +199,18 @@ class RenderConfig:
     """Image height of an orbit made without a dataset."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation of the dpges renderer."""
+    maps: str = "rgb"
+    """Comma-separated maps to write (dpges renderer, PNG folder): rgb, depth (surfel depth D_s),
+    normal (surfel normal N_s), surfels (C_s/(W_s+W_G)), gaussians (C_G/(W_s+W_G)), transmittance
+    (T_K).  With more than rgb, each map goes to OUT/<map>/ as <frame>.png plus the raw <frame>.npy."""
+
+    def map_list(self) -> list[str]:
+        names = [m.strip() for m in str(self.maps).split(",") if m.strip()]
+        bad = [m for m in names if m not in MAP_KINDS]
+        if not names or bad:
+            raise ValueError(f"--maps {self.maps!r}: unknown map {', '.join(bad) or '(none given)'}; choose from "
+                             + ", ".join(MAP_KINDS))
+        return list(dict.fromkeys(names))
 
     def validate(self) -> None:
         for name, lo in (("frames", 1), ("fps", 1), ("width", 1), ("height", 1)):
@@ -159,6 +218,12 @@ class RenderConfig:
             if v < lo:
                 raise ValueError(f"--{name} must be >= {lo}, got {v}")
         suffix = Path(self.out).suffix.lower()
+        if self.map_list() != ["rgb"]:
+            if suffix:
+                raise ValueError(f"{self.out}: --maps {self.maps} writes a folder of PNG + .npy files per map; give "
+                                 "a path without extension")
+            if self.renderer != "dpges":
+                raise ValueError("--maps other than rgb come from the dpges renderer; drop --renderer gl")
         if suffix not in OUTPUT_KINDS:
             raise ValueError(f"{self.out}: unsupported output type {suffix!r}; write a .gif, an .mp4, or a folder "
                              "of PNGs (a path without extension)")
@@ -219,6 +284,9 @@ def run_render(cfg: RenderConfig) -> int:
     cfg.validate()
     opened = open_model(cfg.model)
     cams, bg = render_cameras(cfg, opened)
+    kinds = cfg.map_list()
+    if kinds != ["rgb"]:
+        return _run_render_maps(cfg, opened, cams, bg, kinds)
     draw = frame_renderer(opened, cfg.renderer, cfg.backend)
     frames = [to_uint8(draw(cam, bg)) for cam in tqdm(cams, desc=f"render ({cfg.renderer})", unit="frame", file=sys.stderr)]
     out = Path(cfg.out)
@@ -237,4 +305,22 @@ def run_render(cfg: RenderConfig) -> int:
         for cam, f in zip(cams, frames):
             save_png(out / f"{Path(cam.image_name or 'frame').stem}.png", f)
     print(f"wrote {len(frames)} frames ({cfg.renderer} renderer) to {out}")
+    return 0
+
+
+def _run_render_maps(cfg: RenderConfig, opened, cams, bg, kinds: list[str]) -> int:
+    from tqdm import tqdm
+
+    params = model_params(opened.model, "cpu")
+    opts = options_from_settings(opened.settings, cfg.backend)
+    opts.return_maps = True
+    out = Path(cfg.out)
+    for cam in tqdm(cams, desc="render (maps)", unit="frame", file=sys.stderr):
+        maps = render_maps(render_view(params, cam, opts, background=bg))
+        stem = Path(cam.image_name or "frame").stem
+        for k in kinds:
+            img, raw = maps[k]
+            save_png(out / k / f"{stem}.png", img)
+            save_npy(out / k / f"{stem}.npy", raw)
+    print(f"wrote {len(cams)} frames of {', '.join(kinds)} (PNG + .npy) to {out}/<map>/")
     return 0

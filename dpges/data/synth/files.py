@@ -15,7 +15,7 @@ from .config import SynthError
 
 GENERATOR = "dpges synth"
 TOP_LEVEL = {"scene.json", "transforms_train.json", "transforms_val.json", "transforms_test.json",
-             "points3d.ply", "train", "test"}
+             "points3d.ply", "mesh_gt.ply", "train", "test"}
 VIEW_FILE = re.compile(r"^r_\d+(\.png|_depth\.npy|_normal\.npy)$")
 TEMP_FILE = re.compile(r"^\.synth-tmp-")
 
@@ -59,6 +59,24 @@ def write_ply(path: Path, xyz: np.ndarray, rgb_u8: np.ndarray, normals: np.ndarr
         v[name] = rgb_u8[:, k]
     buf = io.BytesIO()
     PlyData([PlyElement.describe(v, "vertex")], byte_order="<").write(buf)
+    write_bytes(path, buf.getvalue())
+
+
+def write_mesh_ply(path: Path, positions: np.ndarray, normals: np.ndarray, triangles: np.ndarray) -> None:
+    """Binary little-endian triangle-mesh PLY: element ``vertex`` (float x, y, z, nx, ny, nz) and
+    element ``face`` (uchar-counted int ``vertex_indices``), the layout Open3D, trimesh and MeshLab read."""
+    from plyfile import PlyData, PlyElement
+
+    v = np.empty(len(positions), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"),
+                                        ("nz", "f4")])
+    for k, name in enumerate("xyz"):
+        v[name] = positions[:, k]
+        v["n" + name] = normals[:, k]
+    f = np.empty(len(triangles), dtype=[("vertex_indices", "i4", (3,))])
+    f["vertex_indices"] = triangles.astype(np.int32)
+    buf = io.BytesIO()
+    PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face", len_types={"vertex_indices": "u1"})],
+            byte_order="<").write(buf)
     write_bytes(path, buf.getvalue())
 
 

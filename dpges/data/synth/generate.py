@@ -100,7 +100,8 @@ def generate_scene(cfg: SynthConfig) -> dict:
     (Blender/OpenGL camera-to-world: camera looks along its -z, +y up); RGBA PNGs
     ``train/r_i.png``, ``test/r_i.png``; with ``depth_normals``, ``<split>/r_i_depth.npy``
     (float32 (H, W) view-space z at the pixel centre, 0 where empty) and ``<split>/r_i_normal.npy``
-    (float32 (H, W, 3) world unit normals, 0 where empty); ``points3d.ply``; ``scene.json``.
+    (float32 (H, W, 3) world unit normals, 0 where empty); ``points3d.ply``; ``mesh_gt.ply`` (the
+    ground-truth triangle mesh of every object, world frame, for ``dpges bench geometry``); ``scene.json``.
 
     Returns:
         A summary dict: out_dir, objects, num_train, num_test, width, height, num_points,
@@ -149,6 +150,9 @@ def generate_scene(cfg: SynthConfig) -> dict:
     rgb8 = np.round(np.clip(colors, 0.0, 1.0) * 255.0).astype(np.uint8)
     files.write_ply(out / "points3d.ply", scene.points, rgb8, scene.normals.astype(np.float32))
     record("points3d.ply", "points")
+    P, N, T = scene.layout.merged()
+    files.write_mesh_ply(out / "mesh_gt.ply", P, N, T)
+    record("mesh_gt.ply", "mesh")
     for split, cams in (("train", scene.train), ("val", scene.test), ("test", scene.test)):
         src = "test" if split == "val" else split
         files.write_json(out / f"transforms_{split}.json", _transforms(cams, src, cfg.camera_angle_x))
@@ -168,6 +172,7 @@ def generate_scene(cfg: SynthConfig) -> dict:
         "width": cfg.width,
         "height": cfg.height,
         "num_points": int(len(scene.points)),
+        "mesh_gt": "mesh_gt.ply",
     })
     files.write_json(out / "scene.json", meta)
     record("scene.json", "json")

@@ -247,6 +247,14 @@ class SceneLayout:
     noise_seed: int
     """32-bit seed of the GLSL value-noise hash."""
 
+    def merged(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All meshes as one: positions (V,3) float32, unit normals (V,3) float32, triangles (T,3) uint32."""
+        P = np.concatenate([m.positions for m in self.meshes]).astype(np.float32)
+        N = np.concatenate([m.normals for m in self.meshes]).astype(np.float32)
+        offsets = np.cumsum([0] + [len(m.positions) for m in self.meshes[:-1]])
+        T = np.concatenate([m.triangles.astype(np.int64) + o for m, o in zip(self.meshes, offsets)])
+        return P, N, T.astype(np.uint32)
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(min (3,), max (3,)) of all vertex positions."""
         P = np.concatenate([m.positions for m in self.meshes])
