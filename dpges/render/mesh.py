@@ -73,7 +73,7 @@ class MeshConfig:
     """Fuse a pixel only where the surfels cover it: 1 - T_K (or the 2DGS alpha) > this."""
     bbox: Optional[str] = None
     """Unbounded scenes: x0,y0,z0,x1,y1,z1 world box; depth samples outside it are dropped and
-    the mesh is cropped to it."""
+    the mesh is cropped to it (write --bbox=-1,-1,-1,1,1,1 when it starts with a minus sign)."""
     min_weight: float = field(default=1.0, metadata={"gt": 0})
     """Mesh only voxels observed (within the truncation band) by at least this many views."""
     keep_components: int = field(default=50, metadata={"min": 0})
