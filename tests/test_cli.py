@@ -14,7 +14,7 @@ from dpges.cli import COMMANDS, main
 from dpges.configs import add_dataclass_arguments, config_to_dict, dataclass_from_args, field_docs
 
 EXPECTED = {"synth", "colmap", "train", "eval", "render", "view", "serve", "bench", "demo", "fetch-weights",
-            "export-web"}
+            "export-web", "mesh"}
 
 
 def test_all_final_command_names_exist():

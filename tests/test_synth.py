@@ -193,13 +193,14 @@ def test_deterministic(scene_dir, tmp_path):
     again = tmp_path / "again"
     generate_scene(SynthConfig(again, **SMALL))
     a, b = _payload(scene_dir), _payload(again)
-    assert a.keys() == b.keys() and len(a) == 3 + 1 + 8 * 3
+    assert a.keys() == b.keys() and len(a) == 3 + 2 + 8 * 3  # transforms x3, points3d + mesh_gt, views
     assert all(a[k] == b[k] for k in a)
     other = tmp_path / "other"
     generate_scene(SynthConfig(other, **{**SMALL, "seed": 4}))
     c = _payload(other)
     assert c["train/r_0.png"] != a["train/r_0.png"]
     assert c["points3d.ply"] != a["points3d.ply"]
+    assert c["mesh_gt.ply"] != a["mesh_gt.ply"]  # the layout is seeded too
     ia = np.asarray(Image.open(scene_dir / "train/r_0.png")).astype(float)
     ic = np.asarray(Image.open(other / "train/r_0.png")).astype(float)
     assert np.abs(ia - ic).mean() > 5.0  # a different scene/camera, not a few flipped bits
