@@ -5,7 +5,9 @@ composite, ``dpges.kernels.composite.render_dpges``), the loss
 
     L = L_rgb + λ1 L_s + λ2 L_scale + λ3 L_t   (+ L_geo when ``cfg.geo``)
 
-and Adam.  Scheduled operations (all from ``cfg``; the paper preset uses the spec's numbers):
+and Adam.  With ``cfg.geo``, L_geo = λ_sd L_sd + λ_sn L_sn + λ_sdn L_sdn (``losses.geo_loss``) on
+the peel's D_s and N_s against the stage-A maps of the view (``geo_ref``, METHOD.md §15).
+Scheduled operations (all from ``cfg``; the paper preset uses the spec's numbers):
 
 | when (iteration i, 1-based)                        | what                                         |
 |----------------------------------------------------|----------------------------------------------|
