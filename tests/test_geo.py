@@ -183,3 +183,29 @@ def test_geo_without_reference_maps_is_a_clear_error(tiny_full_run):
         StageC(dataclasses.replace(cfg, geo=True), data, torch.device("cpu"), geo_ref=(None, None))
     with pytest.raises(TrainingError, match="do not match training view"):
         StageC(dataclasses.replace(cfg, geo=True), data, torch.device("cpu"), geo_ref=({}, {}))
+
+
+def test_geo_run_resumes_inside_stage_c(tiny_full_run, tmp_path):
+    """A --geo run killed in stage C resumes with the stage-A maps (from stage_A_result.pt) and logs
+    L_geo.  To stay fast it starts from the tiny run's finished stage-A state (its 2DGS does not
+    depend on --geo; only the maps stage A hands on do)."""
+    import shutil
+
+    from dpges.train.config import TrainConfig
+    from dpges.train.pipeline import train
+
+    out = tmp_path / "geo"
+    (out / "checkpoints").mkdir(parents=True)
+    shutil.copy(tiny_full_run / "checkpoints" / "stage_A.pt", out / "checkpoints" / "stage_A.pt")
+    saved = json.loads((tiny_full_run / "config.json").read_text())
+    saved.update(geo=True, iters_c=40, out=str(out), checkpoint_every=10)
+    (out / "config.json").write_text(json.dumps(saved))
+    s1 = train(TrainConfig(data=saved["data"], out=out, resume=True, threads=2), max_iterations=100 + 20,
+               progress=False)
+    assert not s1["finished"] and (out / "checkpoints" / "stage_C.pt").exists()
+    s2 = train(TrainConfig(data=saved["data"], out=out, resume=True, threads=2), progress=False)
+    assert s2["finished"]
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["iter"]) for r in rows if r.get("event") == "resumed"] == [("A", 600), ("C", 20)]
+    c_rows = [r for r in rows if r.get("stage") == "C" and "loss" in r]
+    assert c_rows and all(r["l_sd"] > 0 and 0 <= r["l_sn"] <= 2 for r in c_rows)
