@@ -35,12 +35,75 @@ def atomic_open(path: str | os.PathLike, *, temp_prefix: str | None = None) -> I
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None and (
+                exc.filename is None or str(exc.filename) == str(tmp)):
+            # name the file the user asked for, not our temp name
+            raise type(exc)(exc.errno, exc.strerror, str(path)) from exc
         raise
+
+
+#: temp names written by atomic_open (``.<name>.<pid>.<8 hex>.tmp``) and by writers that need the
+#: real suffix (``.<stem>.<pid>.tmp.<ext>``, dpges render's GIF/MP4)
+_TEMP_RE = None
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete temp files that interrupted atomic writes left in ``folder`` (those whose writing
+    process is gone); returns what was removed.  The destination files are never touched."""
+    import re
+
+    global _TEMP_RE
+    if _TEMP_RE is None:
+        _TEMP_RE = re.compile(r"^\..+\.(\d+)(?:\.[0-9a-f]{8}\.tmp|\.tmp\.[A-Za-z0-9]+)$")
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for p in entries:
+        m = _TEMP_RE.match(p.name)
+        if not m or not p.is_file():
+            continue
+        pid = int(m.group(1))
+        if pid != os.getpid() and _alive(pid):
+            continue  # another process is writing it right now
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
+def check_writable(folder: str | os.PathLike) -> None:
+    """Raise the OSError a write into ``folder`` would meet (read-only, permissions, a file in
+    the way), before any work is done; the folder is created if missing (and its parents)."""
+    import tempfile
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(20, "Not a directory", str(folder))
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".dpges-probe."):
+            pass
+    except OSError as exc:
+        raise type(exc)(exc.errno, exc.strerror, str(folder)) from None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, temp_prefix: str | None = None) -> None:
