@@ -181,14 +181,14 @@ def _stage_a_views(run: Path, run_cfg: dict, data, min_alpha: float, progress):
 
 def surface_views(cfg: MeshConfig, progress=None) -> tuple[list | object, object, dict]:
     """(iterator of SurfaceView over the training cameras, dataset, run config)."""
-    from .model import find_model, open_model
+    from .model import open_model
 
     progress = progress or (lambda it: it)
     ply_or_run = Path(cfg.model)
     if cfg.surfels == "stage-a":
         if not ply_or_run.is_dir():
             raise MeshError(f"{ply_or_run}: --surfels stage-a needs the training run folder, not a model file")
-        _, run_cfg = find_model(ply_or_run) if (ply_or_run / "model.ply").exists() else (None, _read_config(ply_or_run))
+        run_cfg = _read_config(ply_or_run)
         data = _dataset(cfg, run_cfg)
         return _stage_a_views(ply_or_run, run_cfg, data, cfg.min_alpha, progress), data, run_cfg
     opened = open_model(ply_or_run)
