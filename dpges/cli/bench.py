@@ -21,25 +21,33 @@ DEFAULT_OUT = {"kernels": "kernels.json", "train-lego": "train_lego"}
 class BenchConfig:
     """Run a benchmark: fps (frames per second of the OpenGL renderer for a model: `dpges bench fps
     MODEL_OR_RUN`), kernels (rasterizer speed/memory, reference vs compiled) or train-lego (DP-GES
-    vs the GES-mode baseline on NeRF-Synthetic lego).  Extra arguments after `--` go to the
+    vs the GES-mode baseline on NeRF-Synthetic lego) or geometry (chamfer distance and normal
+    consistency of a mesh from `dpges mesh` against the scene's ground truth: `dpges bench geometry
+    MESH.ply --data SCENE`).  Extra arguments after `--` go to the
     kernels / train-lego scripts, e.g. `dpges bench kernels -- --sizes A`."""
 
-    which: Literal["fps", "kernels", "train-lego"]
+    which: Literal["fps", "kernels", "train-lego", "geometry"]
     """Which benchmark to run."""
     model: Optional[Path] = field(default=None, metadata={"positional": True, "exists": True})
     """fps: the model.ply or training run folder to time; train-lego: the NeRF-Synthetic lego
-    folder (required: the run trains it, about 30 minutes per mode on 2 cores)."""
+    folder (required: the run trains it, about 30 minutes per mode on 2 cores); geometry: the mesh to
+    score (from dpges mesh)."""
+    data: Optional[Path] = field(default=None, metadata={"exists": True})
+    """geometry: the scene folder (its mesh_gt.ply is the ground truth, its cameras decide what was seen)."""
+    gt: Optional[Path] = field(default=None, metadata={"exists": True})
+    """geometry: the ground-truth mesh (default: DATA/mesh_gt.ply, written by dpges synth)."""
     cameras: Literal["test", "orbit"] = "test"
     """fps: the dataset's test cameras (when the run's dataset is there) or an orbit around the model."""
     matrices: Optional[Path] = field(default=None, metadata={"exists": True})
     """fps: a text file of per-camera projection and view matrices as GES's eval program reads
     them (format: the dpges.eval.fps module docstring), instead of --cameras."""
     views: int = field(default=20, metadata={"min": 1})
-    """fps: at most this many cameras (test views or orbit frames)."""
+    """fps: at most this many cameras (test views or orbit frames); geometry: normal maps of this many test views."""
     rounds: int = field(default=3, metadata={"min": 1})
     """fps: timed rounds over all cameras (the GES protocol uses 10)."""
     out: Optional[Path] = None
-    """fps: JSON output (default: RUN/bench/fps.json, or fps.json beside the model.ply)."""
+    """fps: JSON output (default: RUN/bench/fps.json, or fps.json beside the model.ply); geometry: output
+    folder for geometry.json and normals.png (default: MESH_geometry/ beside the mesh)."""
     args: tuple[str, ...] = ()
     """Arguments passed to the kernels / train-lego script (use after `--`).  Their results go to
     ./dpges-bench/ unless `-- --out PATH` says otherwise (never into the source tree's
@@ -50,6 +58,8 @@ class BenchConfig:
 
         if self.which == "fps" and self.model is None:
             raise OptionError("bench fps needs the model: dpges bench fps MODEL_OR_RUN")
+        if self.which == "geometry" and self.model is None:
+            raise OptionError("bench geometry needs the mesh: dpges bench geometry MESH.ply --data SCENE")
         if self.which == "train-lego" and self.model is None and "--data" not in self.args:
             raise OptionError("bench train-lego needs the lego dataset folder: dpges bench train-lego "
                               "PATH/TO/nerf_synthetic/lego (it trains for about 30 minutes per mode)")
@@ -70,6 +80,10 @@ def run_bench(cfg: BenchConfig) -> int:
         from dpges.eval.fps import run_fps
 
         return run_fps(cfg)
+    if cfg.which == "geometry":
+        from dpges.eval.geometry import run_geometry
+
+        return run_geometry(cfg)
     script = benchmarks_dir() / BENCHMARKS[cfg.which]
     args = list(cfg.args)
     if "--out" not in args:
