@@ -494,9 +494,8 @@ def test_resolution_rules(tmp_path, capfd):
 def test_bad_resolution_is_a_usage_error(tmp_path, capsys):
     from dpges.cli import main
 
-    with pytest.raises(SystemExit) as e:
-        main(["train", str(tmp_path), str(tmp_path / "o"), "--resolution", "5"])
-    assert e.value.code == 2 and "--resolution 5" in capsys.readouterr().err
+    assert main(["train", str(tmp_path), str(tmp_path / "o"), "--resolution", "5"]) == 2
+    assert "--resolution 5" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
 # ---------------------------------------------------------------------------- broken input
