@@ -14,13 +14,15 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+
+from dpges.data.reader_options import ReaderOverrides
 from pathlib import Path
 from typing import Literal, Optional
 
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(ReaderOverrides):
     """Render a trained run's test views with the differentiable renderer and write
     RUN/eval/metrics.json plus renders, ground truth and error images."""
 
@@ -39,18 +41,6 @@ class EvalConfig:
     renderer, scored on its 8-bit images as GES's gl_eval does."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation of the dpges renderer."""
-    images: Optional[str] = None
-    """Image folder inside the scene, e.g. images_4 (default: the run's, from its config.json)."""
-    resolution: Optional[int] = field(default=None, metadata={"min": -1})
-    """As 3DGS's -r: 1, 2, 4, 8, a target width >= 16, or -1 (default: the run's)."""
-    test_every: Optional[int] = field(default=None, metadata={"min": 0})
-    """Every N-th image is a test view (default: the run's; 8 when unknown)."""
-    background: Optional[str] = None
-    """Background colour: white, black or gray (default: the run's)."""
-    undistort: Optional[Literal["auto", "never"]] = None
-    """Distorted cameras: auto (undistorted copy) or never (default: the run's)."""
-    undistort_dir: Optional[Path] = None
-    """Folder of the undistorted copy (default: the run's)."""
 
     def validate(self) -> None:
         if self.max_views < 0:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass, field
+
+from dpges.data.reader_options import ReaderOverrides
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -173,7 +175,7 @@ def save_npy(path: Path, arr: np.ndarray) -> None:
 
 
 @dataclass
-class RenderConfig:
+class RenderConfig(ReaderOverrides):
     """Render a trained model (a run folder or a model.ply) from the dataset's test or train
     cameras, or along an orbit around them, to PNG frames, a GIF or an MP4.  --renderer gl
     uses the real-time OpenGL renderer (headless EGL), dpges the differentiable one."""
@@ -199,18 +201,6 @@ class RenderConfig:
     """Image height of an orbit made without a dataset."""
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation of the dpges renderer."""
-    images: Optional[str] = None
-    """Image folder inside the scene, e.g. images_4 (default: the run's, from its config.json)."""
-    resolution: Optional[int] = field(default=None, metadata={"min": -1})
-    """As 3DGS's -r: 1, 2, 4, 8, a target width >= 16, or -1 (default: the run's)."""
-    test_every: Optional[int] = field(default=None, metadata={"min": 0})
-    """Every N-th image is a test view (default: the run's; 8 when unknown)."""
-    background: Optional[str] = None
-    """Background colour: white, black or gray (default: the run's)."""
-    undistort: Optional[Literal["auto", "never"]] = None
-    """Distorted cameras: auto (undistorted copy) or never (default: the run's)."""
-    undistort_dir: Optional[Path] = None
-    """Folder of the undistorted copy (default: the run's)."""
     maps: str = "rgb"
     """Comma-separated maps to write (dpges renderer, PNG folder): rgb, depth (surfel depth D_s),
     normal (surfel normal N_s), surfels (C_s/(W_s+W_G)), gaussians (C_G/(W_s+W_G)), transmittance
