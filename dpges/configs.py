@@ -13,6 +13,9 @@ after the field (the PEP 257 "attribute docstring" form)::
 
 Fields without a default become positional arguments; the others become ``--kebab-case``
 options (the snake_case spelling is accepted too), except those declared
+A config class may define ``default_text(name) -> str | None`` (a classmethod): the help's
+"(default: ...)" of a field whose default is ``None`` because it is filled in later (per preset
+and mode in ``TrainConfig``), so ``--help`` says what it really resolves to.
 ``field(default=..., metadata={"positional": True})``: optional positionals (``nargs="?"``).  ``bool`` fields get ``--x/--no-x``;
 ``Literal[...]`` fields get choices; ``Optional[T]`` accepts the word ``none``;
 ``tuple[float, ...]`` fields take several values.
@@ -178,10 +181,14 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             # SUPPRESS: an option not given is absent from the namespace, so the config knows
             # which options the user gave (``given_options``); the default comes from the class
             kw["default"] = argparse.SUPPRESS
-            if kw["help"] is not None and default is not None and tp is not bool:
+            resolved = getattr(cls, "default_text", None)
+            resolved = resolved(f.name) if resolved is not None and default is None else None
+            if resolved:  # filled in later (preset, mode, dataset): say how, not "None"/"off"
+                kw["help"] = f"{help_text} (default: {resolved})"
+            elif kw["help"] is not None and default is not None and tp is not bool:
                 kw["help"] = f"{help_text} (default: {_fmt(default)})"
             elif tp is bool:
-                kw["help"] = f"{help_text} (default: {'on' if default else 'off'})"
+                kw["help"] = f"{help_text} (default: {'on' if default else 'off' if default is not None else 'decided by the other options'})"
             if f.metadata.get("positional"):
                 kw.pop("action", None)
                 kw["default"] = default  # argparse feeds SUPPRESS through a positional's type

@@ -115,8 +115,8 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
         "render_seconds_per_view": t_render / len(per_view),
         "image_size": [views[0].camera.width, views[0].camera.height],
         "renderer": _renderer_label(cfg, opened, draw),
-        "render_settings": {"num_layers": opened.settings.num_layers, "rim_weight": opened.settings.rim_weight,
-                            "source": opened.settings_source},
+        "render_settings": {"kind": opened.settings.kind, "num_layers": opened.settings.num_layers,
+                            "rim_weight": opened.settings.rim_weight, "source": opened.settings_source},
         "per_view": per_view,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -127,6 +127,8 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
 
 def _renderer_label(cfg: EvalConfig, opened, draw) -> str:
     s = opened.settings
+    if s.kind != "dpges":
+        return f"dpges.kernels.sorted_render (sorted {s.kind}, backend={cfg.backend}), float images clamped to [0, 1]"
     if cfg.renderer == "gl":
         info = getattr(draw, "gl_info", None) or {}
         return (f"gl (OpenGL: {info.get('renderer', '?')}, {info.get('version', '?')}), 8-bit images, "

@@ -554,6 +554,7 @@ def fps_benchmark(cfg, *, opened=None, extra: dict | None = None, progress: bool
     _validate(cfg)
     if opened is None:
         opened = open_model(cfg.model)
+    opened.require_dpges("the OpenGL FPS benchmark")
     sets, cam_info, bg = _camera_sets(cfg, opened)
     load_before = _loadavg()
     renderer = GLRenderer(opened.model, opened.settings)

@@ -158,6 +158,9 @@ class GLRenderer:
         if packed is None:
             packed = (pack_surfels(model.surfels), pack_gaussians(model.gaussians))
         self.settings = (settings or (model.settings if model is not None else None) or RenderSettings()).validate()
+        if self.settings.kind != "dpges":
+            raise GLError(f"the OpenGL renderer draws DP-GES models; this is a {self.settings.kind} baseline model "
+                          "(sorted splatting): render it with `dpges render` or `dpges eval` (offline renderer)")
         self._owns_ctx = ctx is None
         self.ctx = ctx if ctx is not None else create_context()
         self.surfels, self.gaussians = packed

@@ -192,6 +192,7 @@ def surface_views(cfg: MeshConfig, progress=None) -> tuple[list | object, object
         data = _dataset(cfg, run_cfg)
         return _stage_a_views(ply_or_run, run_cfg, data, cfg.min_alpha, progress), data, run_cfg
     opened = open_model(ply_or_run)
+    opened.require_dpges("dpges mesh (surfel depth fusion)")
     if opened.model.num_surfels == 0:
         raise MeshError(f"{opened.path}: the model has no surfels; the mesh is built from the surfel depth")
     data = _dataset(cfg, opened.run_config)

@@ -60,8 +60,18 @@ class OpenedModel:
 
         return load_dataset(path, num_random_points=0, **reader_options(self.run_config, overrides))
 
+    def require_dpges(self, what: str) -> None:
+        """SceneError unless the model is a DP-GES model (surfels + Gaussians, no sorting):
+        ``what`` (the OpenGL viewer, the web export, ...) cannot draw a sorted baseline."""
+        if self.settings.kind != "dpges":
+            raise SceneError(f"{self.path} is a {self.settings.kind} baseline model (sorted splatting); {what} draws "
+                             "DP-GES models only, which need no sorting. Render it with `dpges render MODEL OUT` or "
+                             "score it with `dpges eval` (the offline renderer draws the baselines)")
+
     def describe(self) -> str:
         m, s = self.model, self.settings
+        if s.kind != "dpges":
+            return f"{self.path}: {m.num_gaussians} {s.kind} primitives (sorted baseline), settings from {self.settings_source}"
         bits = [f"{m.num_surfels} surfels + {m.num_gaussians} Gaussians", f"{s.num_layers} layer(s), w = {s.rim_weight:g}",
                 f"settings from {self.settings_source}"]
         if self.skipped:
@@ -97,8 +107,9 @@ def settings_from_config(cfg: dict) -> RenderSettings:
     """Render settings of a run from its config.json (for model files that do not record them)."""
     bg = cfg.get("background")
     bg = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}.get(bg) if isinstance(bg, str) else None
+    kind = cfg.get("mode") if cfg.get("mode") in ("3dgs", "2dgs") else "dpges"
     return RenderSettings(num_layers=int(cfg.get("num_layers") or 3), rim_weight=float(cfg.get("rim_weight") or 30.0),
-                          background=bg)
+                          background=bg, kind=kind)
 
 
 def open_model(path: Path, *, quiet: bool = False) -> OpenedModel:
@@ -119,13 +130,14 @@ def open_model(path: Path, *, quiet: bool = False) -> OpenedModel:
                          "nothing to render")
     opened = OpenedModel(model=model, settings=settings, path=ply, run_config=cfg, skipped=skipped,
                          settings_source=source)
-    if not quiet and (skipped or not model.num_surfels or not model.num_gaussians):
+    dpges_model = settings.kind == "dpges"  # a baseline's model (3dgs, 2dgs) has Gaussians only
+    if not quiet and (skipped or dpges_model and (not model.num_surfels or not model.num_gaussians)):
         what = []
         if skipped:
             what.append(f"skipped {skipped} row(s) with NaN/inf parameters")
-        if not model.num_surfels:
+        if not model.num_surfels and dpges_model:
             what.append("the model has no surfels (rendering the Gaussians alone)")
-        if not model.num_gaussians:
+        if not model.num_gaussians and dpges_model:
             what.append("the model has no Gaussians (rendering the surfels alone)")
         print(f"dpges: {ply}: " + "; ".join(what), file=sys.stderr)
     return opened

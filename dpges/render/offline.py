@@ -265,6 +265,10 @@ def render_cameras(cfg: RenderConfig, opened) -> tuple[list, tuple]:
 
 def frame_renderer(opened, renderer: str, backend: str = "auto"):
     """camera, background -> (H, W, 3) float32 torch image (not clamped), with the chosen renderer."""
+    if opened.settings.kind != "dpges":  # a sorted baseline (3dgs / 2dgs mode): its own renderer
+        if renderer == "gl":
+            opened.require_dpges("the OpenGL renderer (--renderer gl)")
+        return sorted_renderer(opened, backend)
     if renderer == "gl":
         from .gl import GLRenderer
 
@@ -282,6 +286,25 @@ def frame_renderer(opened, renderer: str, backend: str = "auto"):
     return lambda cam, bg: render_view(params, cam, opts, background=bg).color
 
 
+def sorted_renderer(opened, backend: str = "auto", with_depth: bool = False):
+    """camera, background -> (H,W,3) image of a baseline model (settings.kind 3dgs or 2dgs) with the
+    sorted rasterizer it was trained with (``dpges.kernels.sorted_render``); with ``with_depth``
+    the function returns (image, depth (H,W))."""
+    from dpges.kernels.sorted_render import render_sorted
+
+    g = opened.model.gaussians.to("cpu").activated()
+    kind = opened.settings.kind
+
+    @torch.no_grad()
+    def draw(cam, bg):
+        bgt = torch.tensor(bg if bg is not None else cam.background, dtype=torch.float32)
+        color, depth, _ = render_sorted(kind, g, cam.viewmat("cpu"), cam.K_tensor("cpu"), cam.width, cam.height, bgt,
+                                        backend=backend)
+        return (color, depth) if with_depth else color
+
+    return draw
+
+
 def run_render(cfg: RenderConfig) -> int:
     from tqdm import tqdm
 
@@ -296,6 +319,7 @@ def run_render(cfg: RenderConfig) -> int:
     cams, bg = render_cameras(cfg, opened)
     kinds = cfg.map_list()
     if kinds != ["rgb"]:
+        opened.require_dpges("--maps (the surfel/Gaussian decomposition)")
         return _run_render_maps(cfg, opened, cams, bg, kinds)
     draw = frame_renderer(opened, cfg.renderer, cfg.backend)
     frames = [to_uint8(draw(cam, bg)) for cam in tqdm(cams, desc=f"render ({cfg.renderer})", unit="frame", file=sys.stderr)]

@@ -648,6 +648,7 @@ def run_view(cfg: ViewConfig) -> int:
 
     cfg.validate()
     opened = open_model(cfg.model)
+    opened.require_dpges("the OpenGL viewer")
     ctrl, data_bg, start_from = start_view(opened, cfg)
     settings = opened.settings
     bg = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}.get(cfg.background)

@@ -32,9 +32,16 @@ from dpges.kernels.constants import (
 
 from .params import SceneError
 
-__all__ = ["RenderSettings", "COMMENT_PREFIX"]
+__all__ = ["RenderSettings", "COMMENT_PREFIX", "KINDS"]
 
 COMMENT_PREFIX = "dpges render"
+
+#: what a model is and which renderer draws it: dpges (surfels + Gaussians, depth peeling; every
+#: renderer of the project), 3dgs (3D Gaussians only, sorted alpha blending: the ``3dgs`` baseline
+#: mode), 2dgs (2D splats, sorted ray-splat 2DGS: the ``2dgs`` baseline mode).  The sorted kinds
+#: render with the offline renderer only (eval, render); the OpenGL and browser viewers draw
+#: DP-GES models, whose point is to need no sorting.
+KINDS = ("dpges", "3dgs", "2dgs")
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,8 @@ class RenderSettings:
     """Frustum clamp of the EWA Jacobian (x/z, y/z within +-clamp tan(fov/2))."""
     background: Optional[tuple[float, float, float]] = None
     """Linear RGB background the model was trained over (None: not recorded; viewers pick one)."""
+    kind: str = "dpges"
+    """What the model is and which renderer draws it (``KINDS``); recorded only when not dpges."""
 
     @classmethod
     def ges(cls, **kw) -> "RenderSettings":
@@ -62,6 +71,9 @@ class RenderSettings:
         return cls(num_layers=1, rim_weight=GES_RIM_WEIGHT, **kw)
 
     def validate(self, where: str = "render settings") -> "RenderSettings":
+        if self.kind not in KINDS:
+            raise SceneError(f"{where}: kind must be one of {', '.join(KINDS)}, got {self.kind!r} "
+                             "(a model from a newer dpges? upgrade dpges)")
         if not isinstance(self.num_layers, int) or not 1 <= self.num_layers <= 4:
             raise SceneError(f"{where}: num_layers must be 1..4, got {self.num_layers!r}")
         for name in ("rim_weight", "near", "cutoff", "clamp"):
@@ -89,6 +101,9 @@ class RenderSettings:
             v = getattr(self, f.name)
             if f.name == "background":
                 parts += [f.name] + (["none"] if v is None else [repr(float(c)) for c in v])
+            elif f.name == "kind":
+                if v != "dpges":  # files of DP-GES models stay as older dpges versions wrote them
+                    parts += [f.name, v]
             else:
                 parts += [f.name, repr(v)]
         return " ".join(parts)
@@ -115,7 +130,9 @@ class RenderSettings:
                     continue
                 if i + 1 >= len(words):
                     raise ValueError(f"{key} has no value")
-                if key in known:
+                if key == "kind":
+                    values[key] = words[i + 1]
+                elif key in known:
                     values[key] = int(words[i + 1]) if key == "num_layers" else float(words[i + 1])
                 i += 2
         except ValueError as e:

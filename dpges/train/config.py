@@ -15,6 +15,14 @@ Modes (the paper's variants, METHOD.md §8.4):
 * ``base`` — DP-GES Base: SH colour, GES densification (Gaussians = leftover 2DGS splats).
 * ``ges``  — the GES baseline the method is compared against: w = 255, 1 layer, no
   transmittance gradient, SH colour, GES densification.
+* ``3dgs`` — the sorted-splatting baseline at the same budget (3DGS-MCMC / DBS style): stage B
+  alone, 3D Gaussians only, SH colour, MCMC relocation and growth up to the whole budget, from
+  the dataset's points, for the full model's total iteration count (A + B + C).
+* ``2dgs`` — the 2DGS baseline: stage A alone, grown up to the whole budget, for the same total
+  iteration count; the model is every 2D splat, rendered by the sorted 2DGS rasterizer.
+
+``--help`` shows the per-preset and per-mode default of every option left at ``None`` here
+(:meth:`TrainConfig.default_text`); ``dpges train ... --print-config`` prints the resolved values.
 """
 
 from __future__ import annotations
@@ -59,7 +67,17 @@ MODES: dict[str, dict] = {
     # the size/coverage prune removed every surfel (7770 -> 1 on lego, 5000 stage-C iterations)
     "ges": dict(colour="sh", gaussian_init="ges", num_layers=1, rim_weight=255.0, trans_grad=False, split=False,
                 eps_smooth=False, contrib_prune=True, lambda_scale=0.0),
+    # the baselines: one stage each (``stages``); the DP-GES switches do not apply to them
+    "3dgs": dict(colour="sh", init_b="points"),
+    "2dgs": dict(colour="sh"),
 }
+
+#: the stages each mode trains (a stage's result is handed to the next)
+STAGES: dict[str, tuple[str, ...]] = {"full": ("A", "B", "C"), "base": ("A", "C"), "ges": ("A", "C"),
+                                      "3dgs": ("B",), "2dgs": ("A",)}
+
+#: what the baselines' one stage trains for: the full model's total iteration count
+BASELINE_STAGE = {"3dgs": "b", "2dgs": "a"}
 
 
 @dataclass
@@ -75,8 +93,10 @@ class TrainConfig:
     """Output folder of the run."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
     """Iteration counts and budgets: cpu (2 CPU cores), paper (the paper's, for a GPU), tiny (tests)."""
-    mode: Literal["full", "base", "ges"] = "full"
-    """Method variant: full (DP-GES Full), base (SH colour, GES densification), ges (GES baseline)."""
+    mode: Literal["full", "base", "ges", "3dgs", "2dgs"] = "full"
+    """Method variant: full (DP-GES Full), base (SH colour, GES densification), ges (GES baseline),
+    3dgs (sorted 3D Gaussians with MCMC densification at the same budget), 2dgs (stage A's 2DGS alone,
+    grown to the same budget); the baselines train for the same total iteration count A + B + C."""
     resume: bool = False
     """Continue the run in OUT from its last checkpoint (the configuration must match)."""
     downscale: int = field(default=1, metadata={"min": 1})
@@ -98,22 +118,22 @@ class TrainConfig:
     undistorter into a cached copy; never = refuse them."""
     undistort_dir: Optional[Path] = None
     """Where the undistorted copy goes (default: SCENE/undistorted)."""
-    iters_a: Optional[int] = field(default=None, metadata={"min": 1})
-    """Stage A (2DGS) iterations (default: preset)."""
+    iters_a: Optional[int] = field(default=None, metadata={"min": 0})
+    """Stage A (2DGS) iterations (modes 2dgs / 3dgs train one stage for A + B + C)."""
     iters_b: Optional[int] = field(default=None, metadata={"min": 0})
-    """Stage B (MCMC Gaussians) iterations (default: preset)."""
+    """Stage B (MCMC Gaussians) iterations."""
     iters_c: Optional[int] = field(default=None, metadata={"min": 0})
-    """Stage C (joint) iterations (default: preset)."""
+    """Stage C (joint) iterations."""
     budget: Optional[int] = field(default=None, metadata={"min": 1})
-    """Primitive budget N_target = surfels + Gaussians (default: preset)."""
+    """Primitive budget N_target = surfels + Gaussians."""
     init_points: Optional[int] = field(default=None, metadata={"min": 1})
-    """Random initial points for NeRF-Synthetic scenes without a point cloud (default: preset)."""
+    """Random initial points for NeRF-Synthetic scenes without a point cloud."""
     cap_a: Optional[int] = field(default=None, metadata={"min": 1})
-    """Stage A (2DGS) densification stops growing beyond this many splats (default: preset)."""
+    """Stage A (2DGS) densification stops growing beyond this many splats (mode 2dgs: the budget)."""
     num_layers: Optional[int] = field(default=None, metadata={"min": 1, "max": 4})
-    """Peeled surfel layers, 1-4 (default: mode; 3)."""
+    """Peeled surfel layers, 1-4."""
     rim_weight: Optional[float] = field(default=None, metadata={"gt": 0, "max": 255})
-    """Surfel opacity modulation w in alpha = min(1, w G) (default: mode; 30)."""
+    """Surfel opacity modulation w in alpha = min(1, w G)."""
     trans_grad: Optional[bool] = None
     """Let the Gaussian pass send gradients to surfel geometry through the transmittance."""
     split: Optional[bool] = None
@@ -121,29 +141,29 @@ class TrainConfig:
     eps_smooth: Optional[bool] = None
     """KNN-median smoothing of the depth margin (off: raw 2(s_u + s_v))."""
     contrib_prune: Optional[bool] = None
-    """GES contribution pruning of Gaussians early in stage C (default: on for GES-style Gaussians, off
-    for MCMC ones, spec A13)."""
+    """GES contribution pruning of Gaussians early in stage C (on for GES-style Gaussians, off for
+    MCMC ones, spec A13)."""
     eps_factor: float = field(default=2.0, metadata={"gt": 0})
     """Margin constant c in eps = c (s_u + s_v) (spec A7)."""
     colour: Optional[Literal["sb", "sh"]] = None
-    """Colour model: sb (spherical beta, 2 lobes) or sh (degree 3) (default: mode)."""
+    """Colour model: sb (spherical beta, 2 lobes) or sh (degree 3)."""
     gaussian_init: Optional[Literal["mcmc", "ges"]] = None
-    """Gaussians from stage B MCMC, or from the leftover 2DGS splats as GES does (default: mode)."""
+    """Gaussians from stage B MCMC, or from the leftover 2DGS splats as GES does."""
     init_b: Optional[Literal["points", "splats"]] = None
-    """Where stage B's Gaussians start (default: preset): points = the dataset's initial points (SfM,
+    """Where stage B's Gaussians start: points = the dataset's initial points (SfM,
     or random for NeRF-Synthetic; the paper), splats = the centres and colours of stage A's 2DGS
     splats, which sit on the surfaces already, so a short stage B is not spent condensing fog."""
     lr_scale_c: Optional[float] = field(default=None, metadata={"gt": 0})
-    """Multiplier on the stage-C learning rates of Gaussian positions and opacities (default: preset;
-    1 for paper, >1 for short schedules, whose few iterations cannot move them far enough otherwise)."""
+    """Multiplier on the stage-C learning rates of Gaussian positions and opacities (1 for paper, >1
+    for short schedules, whose few iterations cannot move them far enough otherwise)."""
     surfel_scale_c: Optional[float] = field(default=None, metadata={"gt": 0})
-    """Multiply the stage-A surfel scales when stage C starts (default: preset; paper 1 = copy them).
+    """Multiply the stage-A surfel scales when stage C starts (paper 1 = copy them).
     A 2DGS splat of opacity 0.9 falls below alpha 0.5 at 1.1 sigma, the w = 30 disc stays opaque to
     2.6 sigma: shrinking keeps the hand-over render closer to stage A's, which a short stage C needs."""
     lambda_s: float = field(default=0.01, metadata={"min": 0})
     """Weight of L_s (surfel-only L1)."""
     lambda_scale: Optional[float] = field(default=None, metadata={"min": 0})
-    """Weight of L_scale (default: 1e-5 bounded / 5e-5 unbounded scenes; 0 in ges mode)."""
+    """Weight of L_scale."""
     lambda_t: float = field(default=0.08, metadata={"min": 0})
     """Weight of L_t (transmittance)."""
     geo: bool = False
@@ -156,7 +176,7 @@ class TrainConfig:
     lambda_sdn: float = field(default=0.05, metadata={"min": 0})
     """--geo: weight λ6 of L_sdn = mean (1 − N_s·V(D_s)) (normal against the normal of its own depth)."""
     sh_degree: Optional[int] = field(default=None, metadata={"min": 0, "max": 3})
-    """Maximum SH degree (default: preset)."""
+    """Maximum SH degree."""
     checkpoint_every: Optional[int] = field(default=None, metadata={"min": 1})
     """Write a checkpoint every N iterations (and at every stage end)."""
     densify_until_a: Optional[int] = field(default=None, metadata={"min": 0})
@@ -179,11 +199,60 @@ class TrainConfig:
     """CPU threads (0: all cores)."""
     log_every: int = field(default=20, metadata={"min": 1})
     """Write a log line every N iterations."""
+    print_config: bool = False
+    """Print the resolved configuration (what OUT/config.json holds: preset, mode and dataset
+    defaults filled in) as JSON, and exit without training."""
+
+    @classmethod
+    def default_text(cls, name: str) -> str | None:
+        """The help text of an option left at ``None``: its default per preset and per mode, as
+        :meth:`resolve` fills it in (None: the field has a plain default)."""
+        if name == "lambda_scale":
+            return "1e-5 bounded (NeRF-Synthetic), 5e-5 unbounded scenes (COLMAP, LLFF, Nerfstudio); mode ges 0"
+        by_mode = {m: v[name] for m, v in MODES.items() if name in v}
+        by_preset = {p: v[name] for p, v in PRESETS.items() if name in v}
+        parts = []
+        if by_mode:
+            parts.append("mode " + ", ".join(f"{m} {_show(v)}" for m, v in by_mode.items()))
+        if by_preset:
+            parts.append(("preset " if not by_mode else "otherwise preset ")
+                         + ", ".join(f"{p} {_show(v)}" for p, v in by_preset.items()))
+        if name == "iters_a":
+            parts.append("mode 2dgs A + B + C")
+        elif name == "iters_b":
+            parts.append("mode 3dgs A + B + C")
+        elif name == "cap_a":
+            parts.append("mode 2dgs the budget")
+        elif name == "densify_until_a":
+            parts.append("mode 2dgs scaled with its longer stage A")
+        if not parts:
+            return None
+        unused = [m for m, st in STAGES.items() if not _uses(name, st)]
+        return "; ".join(parts) + (f"; unused in mode {', '.join(unused)}" if unused else "")
 
     def resolve(self, bounded: bool | None = None) -> "TrainConfig":
-        """A copy with every ``None`` filled from the preset, the mode and the dataset."""
+        """A copy with every ``None`` filled from the mode, the preset and the dataset (the mode
+        wins where both name a field: 3dgs starts stage B from points whatever the preset says).
+
+        The baselines train one stage for the full model's total iteration count A + B + C (each
+        from the options, else the preset; so the same --iters-a/-b/-c give every mode the same
+        total): mode 2dgs ``iters_a = A + B + C``, ``cap_a = budget``, densification
+        until the same fraction of the (longer) stage as the preset; mode 3dgs ``iters_b = A + B + C``.
+        The stages they skip get 0 iterations."""
         values = dataclasses.asdict(self)
-        for src in (PRESETS[self.preset], MODES[self.mode]):
+        preset = PRESETS[self.preset]
+        total = sum(values[k] if values[k] is not None else preset[k] for k in ("iters_a", "iters_b", "iters_c"))
+        if self.mode in BASELINE_STAGE:
+            own = f"iters_{BASELINE_STAGE[self.mode]}"
+            for k in ("iters_a", "iters_b", "iters_c"):
+                values[k] = total if k == own else 0
+        if self.mode == "2dgs":
+            budget = values["budget"] if values["budget"] is not None else preset["budget"]
+            if values["cap_a"] is None:
+                values["cap_a"] = budget
+            if values["densify_until_a"] is None:
+                values["densify_until_a"] = round(preset["densify_until_a"] * values["iters_a"] / preset["iters_a"])
+        for src in (MODES[self.mode], preset):
             for k, v in src.items():
                 if values.get(k) is None:
                     values[k] = v
@@ -214,5 +283,26 @@ class TrainConfig:
                 check_resolution(self.resolution)
             except DatasetError as exc:
                 raise OptionError(str(exc)) from None
+        if self.iters_a == 0 and "A" in STAGES[self.mode]:
+            raise OptionError(f"--iters-a 0: mode {self.mode} needs stage A (its surfels); give it at least 1 iteration")
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise OptionError(f"OUT {self.out} is a file, not a folder; choose a folder for the run")
+
+
+def _show(v) -> str:
+    return ("on" if v else "off") if isinstance(v, bool) else str(v)
+
+
+#: the options only a stage reads (for the help's "unused in mode ..."); the rest apply to all
+_STAGE_OPTIONS = {
+    "A": {"cap_a", "densify_until_a"},
+    "B": {"init_b"},
+    "C": {"num_layers", "rim_weight", "trans_grad", "split", "eps_smooth", "contrib_prune", "lr_scale_c",
+          "surfel_scale_c", "lambda_scale", "eps_recompute_at", "split_every", "add_every", "prune_surfels_every",
+          "gaussian_init"},
+}
+
+
+def _uses(name: str, stages: tuple[str, ...]) -> bool:
+    owners = [st for st, names in _STAGE_OPTIONS.items() if name in names]
+    return not owners or any(st in stages for st in owners)

@@ -33,12 +33,13 @@ from dpges.data.reader_options import reader_options
 
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .common import Progress, RunLog
-from .config import TrainConfig
+from .config import STAGES, TrainConfig
 from .densify import TrainingError
 
 #: options that may differ on --resume and are applied (they do not change the result's maths;
 #: ``data`` may name a moved copy of the same dataset, checked by its fingerprint)
-RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out"}
+RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out",
+                  "print_config"}
 
 
 def pick_device(name: str) -> torch.device:
@@ -231,7 +232,7 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
         atomic_write_json(out / "config.json", {**_read_json(out / "config.json"), "data": saved["data"]})
     stages_path = out / "stages.json"
     stages_info = json.loads(stages_path.read_text()) if stages_path.exists() else {}
-    names = ["A", "B", "C"] if rcfg.gaussian_init == "mcmc" else ["A", "C"]
+    names = _stage_names(rcfg)
     log = RunLog(out / "log.jsonl")
     results: dict = {}
     budget = max_iterations
@@ -299,9 +300,10 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
                 log.write(stage=name, event="stage_done", iterations=stage.iteration, seconds=info["seconds"])
     finally:
         log.close()
-    summary = {"out": str(out), "stages": stages_info, "finished": "C" in results}
-    if "C" in results:
-        model = results["C"]
+    last = names[-1]
+    summary = {"out": str(out), "stages": stages_info, "finished": last in results}
+    if last in results:
+        model = final_model(rcfg, results[last], data)
         if model.num_surfels + model.num_gaussians == 0:
             raise TrainingError(f"training left no primitive in {out} (every surfel and Gaussian was pruned); "
                                 "check the images and cameras, or train longer (--iters-a) with a larger --budget")
@@ -311,6 +313,45 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     summary["interrupted"] = interrupted
     summary["signal"] = intr.signum
     return summary
+
+
+def _stage_names(cfg: TrainConfig) -> list[str]:
+    """The stages this run trains: the mode's (``STAGES``); base/ges-style Gaussians skip stage B."""
+    names = list(STAGES[cfg.mode])
+    if cfg.mode in ("full", "base", "ges"):
+        names = ["A", "B", "C"] if cfg.gaussian_init == "mcmc" else ["A", "C"]
+    return names
+
+
+def final_model(cfg: TrainConfig, result, data):
+    """The Model of the last stage's result: stage C's DP-GES model, or a baseline's one stage
+    (3dgs: stage B's Gaussians; 2dgs: stage A's splats) with the render settings of its kind."""
+    from dpges.scene.params import Model
+    from dpges.scene.settings import RenderSettings
+
+    if cfg.mode not in ("3dgs", "2dgs"):
+        return result
+    gaussians = result if cfg.mode == "3dgs" else result.splats
+    bg = tuple(float(c) for c in data.background)
+    return Model(gaussians=gaussians, settings=RenderSettings(kind=cfg.mode, background=bg))
+
+
+def print_config(cfg: TrainConfig) -> int:
+    """``--print-config``: the configuration a run of these options would save (with --resume: the
+    run's own), as JSON; nothing is loaded beyond the layout of the dataset folder."""
+    from dpges.data.dataset import detect_layout
+
+    out = Path(cfg.out)
+    if cfg.resume:
+        cfg = _load_config(cfg, out)
+    bounded = detect_layout(Path(cfg.data)) == "nerf_synthetic"
+    rcfg = cfg.resolve(bounded=bounded)
+    resolved = config_to_dict(rcfg)
+    resolved["print_config"] = False
+    print(json.dumps(resolved, indent=2))
+    print(f"dpges train: mode {rcfg.mode} trains stage(s) {', '.join(_stage_names(rcfg))}; "
+          f"{'bounded' if bounded else 'unbounded'} scene ({detect_layout(Path(cfg.data))} layout)", file=sys.stderr)
+    return 0
 
 
 #: images smaller than this (after --downscale) cannot be trained on meaningfully
@@ -331,6 +372,8 @@ def _check_data_limits(data, cfg: TrainConfig) -> None:
 
 
 def run_train(cfg: TrainConfig) -> int:
+    if cfg.print_config:
+        return print_config(cfg)
     summary = train(cfg)  # errors reach dpges.cli.main, which prints them as one line
     if not summary["finished"]:
         print(f"dpges train: stopped; checkpoint saved in {Path(cfg.out) / 'checkpoints'}; continue with "

@@ -84,6 +84,8 @@ PREFIX = "a"
 SURFEL_OPACITY = 0.8
 """Splats with opacity above this become surfels (GES's ``surfel_mask``)."""
 LEFTOVER_SCALE3 = 0.1
+#: third scale (× mean of the two) of a splat saved as a flat 3D Gaussian (mode 2dgs's model)
+FLAT_SCALE3 = 1e-3
 """Third scale of a leftover splat turned into a 3D Gaussian: 0.1 · mean(s_u, s_v)."""
 RESET_RECOVERY = 200
 """No opacity reset within this many iterations of the stage end (module doc)."""
@@ -162,6 +164,10 @@ class StageAResult:
     """cfg.geo only: train view index -> (H,W,3) CPU unit world normal of the render (0 = empty)."""
     stats: dict[str, float] = field(default_factory=dict)
     """Counts and fractions for the log."""
+    splats: GaussianSet | None = None
+    """mode 2dgs only (the model of the 2DGS baseline): every splat, as a GaussianSet with sigmoid
+    opacity and a third log-scale of log(1e-3 · mean(s_u, s_v)) (flat; the 2DGS renderer reads
+    the first two)."""
 
 
 def _knn_scales(points: np.ndarray, fallback: float) -> np.ndarray:
@@ -227,6 +233,10 @@ class StageA:
         if not (np.isfinite(pts).all() and np.isfinite(cols).all()):
             raise TrainingError(f"stage A: the initial points of {self.data.root} contain NaN/inf values")
         n = pts.shape[0]
+        if n > self.cap and self.cfg.mode == "2dgs":
+            # the 2DGS baseline's budget is its model size: start from a random subset, as stage B does
+            keep = torch.randperm(n, generator=self.generator)[: self.cap].sort().values.numpy()
+            pts, cols, n = pts[keep], cols[keep], self.cap
         if n > self.cap:
             warnings.warn(f"stage A starts from {n} points, more than cap_a = {self.cap}; "
                           "densification will only prune", RuntimeWarning, stacklevel=3)
@@ -383,13 +393,14 @@ class StageA:
         opac = torch.sigmoid(f["opacity_raw"])
         is_surf = opac > SURFEL_OPACITY
         n, n_s = int(opac.shape[0]), int(is_surf.sum())
-        if n_s == 0:
+        baseline = self.cfg.mode == "2dgs"  # its model is every splat: no surfel is needed
+        if n_s == 0 and not baseline:
             raise TrainingError(
                 f"stage A produced no surfel: none of the {n} splats reached opacity > {SURFEL_OPACITY} after "
                 f"{self.iteration} iterations (max {float(opac.max()) if n else 0.0:.3f}); train stage A longer "
                 "(--iters-a) or check the images/cameras"
             )
-        if n_s < MIN_SURFEL_FRACTION * n:
+        if n_s < MIN_SURFEL_FRACTION * n and not baseline:
             warnings.warn(f"stage A: only {n_s} of {n} splats ({100.0 * n_s / n:.2f}%) have opacity > "
                           f"{SURFEL_OPACITY} and become surfels; stage A may be too short", RuntimeWarning,
                           stacklevel=2)
@@ -401,7 +412,13 @@ class StageA:
         s3 = torch.log(LEFTOVER_SCALE3 * torch.exp(ls).mean(dim=1, keepdim=True))
         leftovers = GaussianSet(means=f["means"][rest], quats=f["quats"][rest], log_scales=torch.cat([ls, s3], 1),
                                 opacity_raw=f["opacity_raw"][rest], sh=sh[rest], opacity_activation="sigmoid")
-        res = StageAResult(surfels=surfels, leftovers=leftovers,
+        splats = None
+        if self.cfg.mode == "2dgs":
+            ls = f["log_scales"]
+            flat = torch.log(FLAT_SCALE3 * torch.exp(ls).mean(dim=1, keepdim=True))
+            splats = GaussianSet(means=f["means"], quats=f["quats"], log_scales=torch.cat([ls, flat], 1),
+                                 opacity_raw=f["opacity_raw"], sh=sh, opacity_activation="sigmoid")
+        res = StageAResult(surfels=surfels, leftovers=leftovers, splats=splats,
                            stats={"n_splats": n, "n_surfels": n_s, "n_leftovers": n - n_s,
                                   "surfel_fraction": n_s / max(n, 1)})
         if self.cfg.geo:

@@ -36,7 +36,8 @@ f = min(1, total / 20 000):
 (``every`` keeps a floor of 10 iterations so that relocated Gaussians get some optimisation
 before they are judged again).  At each scheduled i with start < i < until: relocate the dead
 Gaussians (σ ≤ 0.005) onto live ones drawn ∝ σ, then grow by 5 % up to
-cap_B = 0.5 · cfg.budget (METHOD.md §12-A15).
+cap_B = 0.5 · cfg.budget (METHOD.md §12-A15); the ``3dgs`` baseline mode, whose model this stage
+is, grows up to the whole budget.
 
 ``result()`` is a :class:`GaussianSet` with sigmoid opacity (stage C switches it to linear).
 """
@@ -131,7 +132,8 @@ class StageB:
         self.sampler = ViewSampler(len(data.train), seed=cfg.seed * 7919 + 2)
         self.extent = float(data.scene_extent)
         self.background = torch.tensor(data.background, dtype=torch.float32, device=self.device)
-        self.cap = max(1, int(0.5 * int(cfg.budget)))
+        # the full model leaves half the budget to the surfels (A15); the 3dgs baseline has it all
+        self.cap = max(1, int((1.0 if cfg.mode == "3dgs" else 0.5) * int(cfg.budget)))
         self.colour = cfg.colour
         if self.colour not in ("sb", "sh"):
             raise ValueError(f"stage B: unknown colour model {self.colour!r} (expected 'sb' or 'sh')")

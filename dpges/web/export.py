@@ -69,6 +69,7 @@ def export_web(cfg: ExportWebConfig) -> dict:
 
     cfg.validate()
     opened = open_model(cfg.model)
+    opened.require_dpges("the browser viewer (export-web)")
     ps, pg = pack_surfels(opened.model.surfels), pack_gaussians(opened.model.gaussians)
     from dpges.render.gl import bounding_sphere
 

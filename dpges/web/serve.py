@@ -91,6 +91,7 @@ def web_copy(ply: Path) -> Path:
 
     t0 = time.perf_counter()
     opened = open_model(ply)  # with the run's config.json beside it: its training cameras start the view
+    opened.require_dpges("the browser viewer (serve)")
     ps, pg = pack_surfels(opened.model.surfels), pack_gaussians(opened.model.gaussians)
     cams, up = start_cameras(opened)
     write_dpweb(out, ps, pg, opened.settings, bounds=bounding_sphere(ps, pg), cameras=cams, up=up)
