@@ -199,6 +199,9 @@ class TrainConfig:
     """CPU threads (0: all cores)."""
     log_every: int = field(default=20, metadata={"min": 1})
     """Write a log line every N iterations."""
+    reuse_stages: Optional[Path] = field(default=None, metadata={"exists": True})
+    """Another run folder whose finished stages this run takes over where the options they read
+    agree (e.g. a 2-layer variant reuses the full run's stages A and B); the rest are trained."""
     print_config: bool = False
     """Print the resolved configuration (what OUT/config.json holds: preset, mode and dataset
     defaults filled in) as JSON, and exit without training."""

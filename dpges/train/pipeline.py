@@ -39,7 +39,7 @@ from .densify import TrainingError
 #: options that may differ on --resume and are applied (they do not change the result's maths;
 #: ``data`` may name a moved copy of the same dataset, checked by its fingerprint)
 RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out",
-                  "print_config"}
+                  "print_config", "reuse_stages"}
 
 
 def pick_device(name: str) -> torch.device:
@@ -234,6 +234,11 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     stages_info = json.loads(stages_path.read_text()) if stages_path.exists() else {}
     names = _stage_names(rcfg)
     log = RunLog(out / "log.jsonl")
+    if rcfg.reuse_stages is not None:
+        from .reuse import adopt_stages
+
+        for name in adopt_stages(rcfg, out, names, stages_info):
+            log.write(stage=name, event="reused", source=str(rcfg.reuse_stages))
     results: dict = {}
     budget = max_iterations
     interrupted = False
