@@ -79,6 +79,45 @@ def orbit_cameras(cameras: list, n: int) -> list:
     return out
 
 
+def interpolated_path(cameras: list, n_between: int) -> list:
+    """A smooth path through ``cameras`` in the order given (METHOD.md §12-A11: "interpolating
+    consecutive test poses"), for the popping benchmark.
+
+    Every camera is a key frame; between keys a and b, ``n_between`` frames at s = j / (n_between
+    + 1), j = 1..n_between, have the camera-to-world rotation R(s) = slerp(R_a^T, R_b^T, s)^T
+    (scipy ``Slerp``: the shortest rotation) and the centre C(s) = (1 - s) C_a + s C_b.  All
+    frames take the intrinsics, size, near/far and background of the first camera; key frames
+    keep their own pose.  Returns (P - 1)(n_between + 1) + 1 cameras for P >= 2 keys, named
+    ``path_0000``, ``path_0001``, ...
+    """
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation, Slerp
+
+    if len(cameras) < 2:
+        raise ValueError(f"interpolated_path needs at least 2 cameras, got {len(cameras)}")
+    if int(n_between) != n_between or n_between < 0:
+        raise ValueError(f"n_between must be an integer >= 0, got {n_between}")
+    n_between = int(n_between)
+    ref = cameras[0]
+    keys_c2w = Rotation.from_matrix(np.stack([np.asarray(c.R).T for c in cameras]))
+    slerp = Slerp(np.arange(len(cameras), dtype=np.float64), keys_c2w)
+    out = []
+
+    def add(R, centre):
+        R = np.asarray(R, dtype=np.float64)
+        out.append(replace(ref, R=R, t=-R @ centre, image_name=f"path_{len(out):04d}", meta={}))
+
+    for a in range(len(cameras) - 1):
+        add(cameras[a].R, cameras[a].center)
+        ca, cb = cameras[a].center, cameras[a + 1].center
+        for j in range(1, n_between + 1):
+            s = j / (n_between + 1)
+            add(slerp([a + s]).as_matrix()[0].T, (1.0 - s) * ca + s * cb)
+    add(cameras[-1].R, cameras[-1].center)
+    return out
+
+
 def to_uint8(img: torch.Tensor) -> np.ndarray:
     return (img.detach().clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
