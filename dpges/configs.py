@@ -65,9 +65,10 @@ def check_value(name: str, value: Any, meta: Any, *, label: str | None = None, p
     if value is None or isinstance(value, bool):
         return
     label = label or option_name(name)
-    if paths and meta.get("exists") and not Path(value).expanduser().exists():
-        raise OptionError(f"{label} {value}: no such file or folder; check the path")
     values = value if isinstance(value, (tuple, list)) else (value,)
+    for v in values if paths and meta.get("exists") else ():
+        if not Path(v).expanduser().exists():
+            raise OptionError(f"{label} {v}: no such file or folder; check the path")
     for v in values:
         if isinstance(v, float) and not math.isfinite(v) and not meta.get("allow_nonfinite"):
             raise OptionError(f"{label} {v}: must be a finite number")
@@ -146,12 +147,13 @@ def _converter(tp: Any, optional: bool):
     return conv
 
 
-def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
-    """Add one argument per field of the dataclass ``cls`` to ``parser``."""
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """Add one argument per field of the dataclass ``cls`` to ``parser`` (except those in ``skip``,
+    which the caller sets itself)."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
     for f in dataclasses.fields(cls):
-        if not f.init or f.name.startswith("_"):
+        if not f.init or f.name.startswith("_") or f.name in skip:
             continue
         tp, optional = _unwrap_optional(hints[f.name])
         has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING

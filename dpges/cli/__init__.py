@@ -31,16 +31,40 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
                    "write a static browser-viewer site for a model (compact web format)"),
     "mesh": ("dpges.render.mesh", "MeshConfig", "run_mesh",
              "extract a triangle mesh from a trained model (TSDF fusion of the surfel depth, Open3D)"),
-    "bench": ("dpges.cli.bench", "BenchConfig", "run_bench", "run a benchmark (fps, kernels, train-lego)"),
+    "bench": ("dpges.cli.bench", "BenchConfig", "run_bench",
+              "run a benchmark (quality, popping, report, fps, kernels, geometry)"),
     "fetch-weights": ("dpges.eval.lpips_weights", "FetchWeightsConfig", "run_fetch_weights",
                       "fetch LPIPS backbone weights (AlexNet, VGG16) into the cache"),
 }
 
 
-def _load(name: str):
-    module, cfg_name, fn_name, _ = COMMANDS[name]
+def _load(name: str, which: str | None = None):
+    """(config class, run function) of a command (``which``: the benchmark of ``dpges bench``)."""
+    if name == "bench" and which is not None:
+        from dpges.cli.bench import BENCH_COMMANDS
+
+        module, cfg_name, fn_name, _ = BENCH_COMMANDS[which]
+    else:
+        module, cfg_name, fn_name, _ = COMMANDS[name]
     mod = importlib.import_module(module)
     return getattr(mod, cfg_name), getattr(mod, fn_name)
+
+
+def _add_bench(sub, only_which: str | None) -> None:
+    """``dpges bench WHICH ...``: one sub-parser per benchmark, each with its own config's options."""
+    from dpges.cli.bench import BENCH_COMMANDS, BenchConfig
+
+    p = sub.add_parser("bench", help=COMMANDS["bench"][3], description=inspect.cleandoc(BenchConfig.__doc__),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    bsub = p.add_subparsers(dest="which", metavar="WHICH", parser_class=_Parser)
+    for which, (_, _, _, summary) in BENCH_COMMANDS.items():
+        if only_which in (which, "*"):
+            cfg_cls, _ = _load("bench", which)
+            q = bsub.add_parser(which, help=summary, description=inspect.cleandoc(cfg_cls.__doc__ or summary),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+            add_dataclass_arguments(q, cfg_cls, skip=("which",))
+        else:
+            bsub.add_parser(which, help=summary, add_help=False)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -51,8 +75,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The top-level parser; sub-command configs are imported only for ``only`` (or all with "*")."""
+def build_parser(only: str | None = None, which: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser; sub-command configs are imported only for ``only`` (or all with "*")
+    and, for ``dpges bench``, the benchmark ``which``."""
     parser = _Parser(
         prog="dpges",
         description="DP-GES: depth-peeled Gaussian-enhanced surfels. Train, evaluate and render.",
@@ -64,7 +89,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
                         help="show the Python traceback of an error (also: DPGES_DEBUG=1; before or after the command)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, _, _, summary) in COMMANDS.items():
-        if only in (name, "*"):
+        if name == "bench" and only in (name, "*"):
+            _add_bench(sub, "*" if only == "*" else which)
+        elif only in (name, "*"):
             cfg_cls, _ = _load(name)
             p = sub.add_parser(name, help=summary, description=inspect.cleandoc(cfg_cls.__doc__ or summary),
                                formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -89,16 +116,25 @@ def main(argv: list[str] | None = None) -> int:
     if "--" in argv:  # everything after `--` goes to the command's `args` field (dpges bench)
         i = argv.index("--")
         argv, passthrough = argv[:i], argv[i + 1:]
-    parser = build_parser(only=command)
+    which = None
+    if command == "bench":
+        rest = [a for a in argv[argv.index("bench") + 1:] if not a.startswith("-")]
+        from dpges.cli.bench import BENCH_COMMANDS
+
+        which = rest[0] if rest and rest[0] in BENCH_COMMANDS else None
+    parser = build_parser(only=command, which=which)
     ns = parser.parse_args(argv)
     if passthrough:
         ns.args = tuple(passthrough)
     if ns.command is None:
         parser.print_help()
         return 0
+    if ns.command == "bench" and getattr(ns, "which", None) is None:
+        build_parser(only="bench", which="*").parse_args(["bench", "--help"])
+        return 0
     errors.install_sigterm()
     try:
-        cfg_cls, run = _load(ns.command)
+        cfg_cls, run = _load(ns.command, getattr(ns, "which", None))
         cfg = dataclass_from_args(cfg_cls, ns)
         validate_config(cfg)
     except OptionError as exc:  # a usage error, like argparse's own: exit 2 before any work

@@ -1,7 +1,15 @@
-"""``dpges bench``: run a benchmark script from the source checkout's ``benchmarks/`` folder.
+"""``dpges bench WHICH``: the benchmarks, run from the installed package (no checkout needed).
 
-Benchmarks measure speed, memory and quality (they are not tests): each prints a table and
-writes JSON under ``benchmarks/results/``.  See ``benchmarks/README.md``.
+Benchmarks measure quality, speed and memory (they are not tests): each prints a table and
+writes JSON (results go to ``./dpges-bench/`` unless ``--out`` says otherwise).  Which command
+regenerates which table: ``benchmarks/README.md``.
+
+* ``quality``  — the paper's tables over variants and seeds (:mod:`dpges.bench.quality`);
+* ``popping``  — temporal consistency along a smooth path (:mod:`dpges.bench.popping`);
+* ``report``   — one self-contained HTML page of the above (:mod:`dpges.bench.report`);
+* ``fps``      — frames per second of the OpenGL renderer for a model (:mod:`dpges.eval.fps`);
+* ``kernels``  — rasterizer speed / memory, reference vs compiled (:mod:`dpges.bench.kernels`);
+* ``geometry`` — chamfer distance and normal consistency of a mesh (:mod:`dpges.eval.geometry`).
 """
 
 from __future__ import annotations
@@ -12,26 +20,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-BENCHMARKS = {"kernels": "kernels.py", "train-lego": "train_lego.py"}
-#: default output (relative to ./dpges-bench) of the scripted benchmarks
-DEFAULT_OUT = {"kernels": "kernels.json", "train-lego": "train_lego"}
+#: benchmark -> (module, config class, run function, one-line summary)
+BENCH_COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "quality": ("dpges.bench.quality", "QualityConfig", "run_quality",
+                "train/reuse every variant x seed on datasets; PSNR/SSIM/LPIPS tables with spreads"),
+    "popping": ("dpges.bench.popping", "PoppingConfig", "run_popping",
+                "temporal consistency (FLIP after exact-flow warping) of models along a smooth path"),
+    "report": ("dpges.bench.report", "ReportConfig", "run_report",
+               "one self-contained HTML page of the quality tables, curves, images and popping"),
+    "fps": ("dpges.cli.bench", "BenchConfig", "run_bench", "frames per second of the OpenGL renderer for a model"),
+    "kernels": ("dpges.cli.bench", "BenchConfig", "run_bench",
+                "rasterizer speed and memory, PyTorch reference vs compiled kernels"),
+    "geometry": ("dpges.cli.bench", "BenchConfig", "run_bench",
+                 "chamfer distance and normal consistency of a mesh against the scene's ground truth"),
+}
 
 
 @dataclass
 class BenchConfig:
-    """Run a benchmark: fps (frames per second of the OpenGL renderer for a model: `dpges bench fps
-    MODEL_OR_RUN`), kernels (rasterizer speed/memory, reference vs compiled) or train-lego (DP-GES
-    vs the GES-mode baseline on NeRF-Synthetic lego) or geometry (chamfer distance and normal
-    consistency of a mesh from `dpges mesh` against the scene's ground truth: `dpges bench geometry
-    MESH.ply --data SCENE`).  Extra arguments after `--` go to the
-    kernels / train-lego scripts, e.g. `dpges bench kernels -- --sizes A`."""
+    """Run a benchmark: `dpges bench WHICH --help` for each one's options.  quality (the paper's
+    tables: variants x seeds x datasets), popping (temporal consistency along a smooth path), report
+    (an HTML page of both), fps (OpenGL frames per second of a model: `dpges bench fps MODEL_OR_RUN`),
+    kernels (rasterizer speed/memory, reference vs compiled; its options after `--`, e.g. `dpges bench
+    kernels -- --sizes A`), geometry (chamfer distance and normal consistency of a mesh from `dpges
+    mesh` against the scene's ground truth: `dpges bench geometry MESH.ply --data SCENE`)."""
 
-    which: Literal["fps", "kernels", "train-lego", "geometry"]
+    which: Literal["fps", "kernels", "geometry"]
     """Which benchmark to run."""
     model: Optional[Path] = field(default=None, metadata={"positional": True, "exists": True})
-    """fps: the model.ply or training run folder to time; train-lego: the NeRF-Synthetic lego
-    folder (required: the run trains it, about 30 minutes per mode on 2 cores); geometry: the mesh to
-    score (from dpges mesh)."""
+    """fps: the model.ply or training run folder to time; geometry: the mesh to score (from dpges mesh)."""
     data: Optional[Path] = field(default=None, metadata={"exists": True})
     """geometry: the scene folder (its mesh_gt.ply is the ground truth, its cameras decide what was seen)."""
     gt: Optional[Path] = field(default=None, metadata={"exists": True})
@@ -49,9 +66,8 @@ class BenchConfig:
     """fps: JSON output (default: RUN/bench/fps.json, or fps.json beside the model.ply); geometry: output
     folder for geometry.json and normals.png (default: MESH_geometry/ beside the mesh)."""
     args: tuple[str, ...] = ()
-    """Arguments passed to the kernels / train-lego script (use after `--`).  Their results go to
-    ./dpges-bench/ unless `-- --out PATH` says otherwise (never into the source tree's
-    benchmarks/results/ unless asked)."""
+    """kernels: arguments for the kernel benchmark (use after `--`).  Its results go to
+    ./dpges-bench/kernels.json unless `-- --out PATH` says otherwise."""
 
     def check(self) -> None:
         from dpges.configs import OptionError
@@ -60,19 +76,6 @@ class BenchConfig:
             raise OptionError("bench fps needs the model: dpges bench fps MODEL_OR_RUN")
         if self.which == "geometry" and self.model is None:
             raise OptionError("bench geometry needs the mesh: dpges bench geometry MESH.ply --data SCENE")
-        if self.which == "train-lego" and self.model is None and "--data" not in self.args:
-            raise OptionError("bench train-lego needs the lego dataset folder: dpges bench train-lego "
-                              "PATH/TO/nerf_synthetic/lego (it trains for about 30 minutes per mode)")
-
-
-def benchmarks_dir() -> Path:
-    import dpges
-
-    d = Path(dpges.__file__).resolve().parents[1] / "benchmarks"
-    if not d.is_dir():
-        raise FileNotFoundError("the benchmarks ship with the source checkout (git clone); "
-                                f"no benchmarks/ folder next to {Path(dpges.__file__).parent}")
-    return d
 
 
 def run_bench(cfg: BenchConfig) -> int:
@@ -84,12 +87,9 @@ def run_bench(cfg: BenchConfig) -> int:
         from dpges.eval.geometry import run_geometry
 
         return run_geometry(cfg)
-    script = benchmarks_dir() / BENCHMARKS[cfg.which]
     args = list(cfg.args)
     if "--out" not in args:
-        out = Path.cwd() / "dpges-bench" / DEFAULT_OUT[cfg.which]
+        out = Path.cwd() / "dpges-bench" / "kernels.json"
         args += ["--out", str(out)]
-        print(f"dpges bench {cfg.which}: results go to {out} (choose with `-- --out PATH`)", file=sys.stderr)
-    if cfg.which == "train-lego" and cfg.model is not None:
-        args += ["--data", str(cfg.model)]
-    return subprocess.call([sys.executable, str(script), *args])
+        print(f"dpges bench kernels: results go to {out} (choose with `-- --out PATH`)", file=sys.stderr)
+    return subprocess.call([sys.executable, "-m", "dpges.bench.kernels", *args])

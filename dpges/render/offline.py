@@ -307,7 +307,10 @@ def frame_renderer(opened, renderer: str, backend: str = "auto"):
     if opened.settings.kind != "dpges":  # a sorted baseline (3dgs / 2dgs mode): its own renderer
         if renderer == "gl":
             opened.require_dpges("the OpenGL renderer (--renderer gl)")
-        return sorted_renderer(opened, backend)
+        from .rgbd import rgbd_renderer
+
+        rgbd = rgbd_renderer(opened, backend)
+        return lambda cam, bg: rgbd(cam, bg)[0]
     if renderer == "gl":
         from .gl import GLRenderer
 
@@ -323,25 +326,6 @@ def frame_renderer(opened, renderer: str, backend: str = "auto"):
     params = model_params(opened.model, "cpu")
     opts = options_from_settings(opened.settings, backend)
     return lambda cam, bg: render_view(params, cam, opts, background=bg).color
-
-
-def sorted_renderer(opened, backend: str = "auto", with_depth: bool = False):
-    """camera, background -> (H,W,3) image of a baseline model (settings.kind 3dgs or 2dgs) with the
-    sorted rasterizer it was trained with (``dpges.kernels.sorted_render``); with ``with_depth``
-    the function returns (image, depth (H,W))."""
-    from dpges.kernels.sorted_render import render_sorted
-
-    g = opened.model.gaussians.to("cpu").activated()
-    kind = opened.settings.kind
-
-    @torch.no_grad()
-    def draw(cam, bg):
-        bgt = torch.tensor(bg if bg is not None else cam.background, dtype=torch.float32)
-        color, depth, _ = render_sorted(kind, g, cam.viewmat("cpu"), cam.K_tensor("cpu"), cam.width, cam.height, bgt,
-                                        backend=backend)
-        return (color, depth) if with_depth else color
-
-    return draw
 
 
 def run_render(cfg: RenderConfig) -> int:

@@ -10,6 +10,8 @@ tensor, view-space z, 0 where empty)``.
   D_s = Σ A_k T_{k−1} D_k / max(1 − T_K, 1e-6) where they cover the pixel (1 − T_K > 0.5, as
   ``dpges render --maps`` and ``dpges mesh``), else 0: the renderer output (RenderOutput) has no
   Gaussian depth, so pixels that only Gaussians cover have no depth and never count as seen.
+* the sorted baselines (kinds 3dgs, 2dgs): their own rasterizer (``dpges.kernels.sorted_render``),
+  the expected (3DGS) or median (2DGS) depth where alpha > 0.5.
 """
 
 from __future__ import annotations
@@ -37,8 +39,28 @@ def _dpges_rgbd(opened, backend: str) -> Callable:
     return draw
 
 
+def _sorted_rgbd(opened, backend: str) -> Callable:
+    """The sorted baselines (kinds 3dgs, 2dgs): their own rasterizer; depth = the expected (3dgs) or
+    median (2dgs) depth where the splats cover the pixel (alpha > COVERED, the surfels' rule), else 0."""
+    from dpges.kernels.sorted_render import render_sorted
+
+    from .offline import COVERED
+
+    g = opened.model.gaussians.to("cpu").activated()
+    kind = opened.settings.kind
+
+    @torch.no_grad()
+    def draw(camera, background=None):
+        bg = torch.tensor(background if background is not None else camera.background, dtype=torch.float32)
+        color, depth, alpha = render_sorted(kind, g, camera.viewmat("cpu"), camera.K_tensor("cpu"), camera.width,
+                                            camera.height, bg, backend=backend)
+        return color.float(), torch.where(alpha > COVERED, depth, torch.zeros_like(depth)).float()
+
+    return draw
+
+
 #: model kind -> maker(opened, backend) -> draw
-_MAKERS: dict[str, Callable] = {"dpges": _dpges_rgbd}
+_MAKERS: dict[str, Callable] = {"dpges": _dpges_rgbd, "3dgs": _sorted_rgbd, "2dgs": _sorted_rgbd}
 
 
 def rgbd_renderer(opened, backend: str = "auto") -> Callable:

@@ -2,8 +2,8 @@
 
 One command::
 
-    .venv/bin/python benchmarks/kernels.py [--sizes A B] [--ops peel splat render ...]
-                                           [--out benchmarks/results/kernels.json]
+    dpges bench kernels [-- --sizes A B --ops peel splat render ... --out kernels.json]
+    (or python -m dpges.bench.kernels ...; default output ./dpges-bench/kernels.json)
 
 For every size, op and backend (``torch`` = reference, ``cpp`` = compiled) a fresh worker
 process (``OMP_NUM_THREADS`` = ``torch.set_num_threads`` = ``--threads``, default 2) builds the
@@ -56,7 +56,9 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+#: the installed package (the benchmark runs from an installed dpges, no checkout needed)
+PKG = Path(__file__).resolve().parents[1]
+REPO = PKG.parent
 SIZES = {"A": (200, 200, 3000, 20000), "B": (400, 400, 15000, 100000)}
 
 
@@ -313,7 +315,7 @@ def _op_raster(modname, fname):
 
 
 def _module_exists(name):
-    return (REPO / "dpges" / "kernels" / f"{name}.py").exists()
+    return (PKG / "kernels" / f"{name}.py").exists()
 
 
 OPS = {"peel": op_peel, "splat": op_splat, "render": op_render, "projection": op_projection}
@@ -396,7 +398,7 @@ def worker(size_name, op, backend, repeats, threads):
 def run_worker(size_name, op, backend, repeats, threads, timeout):
     pp = os.environ.get("PYTHONPATH")
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(REPO) + (os.pathsep + pp if pp else ""))
-    cmd = [sys.executable, __file__, "--worker", size_name, op, backend, "--repeats", str(repeats),
+    cmd = [sys.executable, "-m", "dpges.bench.kernels", "--worker", size_name, op, backend, "--repeats", str(repeats),
            "--threads", str(threads)]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
@@ -439,7 +441,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats per case (median reported)")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenMP threads")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per worker process")
-    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "kernels.json"))
+    ap.add_argument("--out", default=str(Path.cwd() / "dpges-bench" / "kernels.json"))
     ap.add_argument("--worker", nargs=3, metavar=("SIZE", "OP", "BACKEND"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker:
@@ -474,5 +476,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(REPO))
     sys.exit(main())
