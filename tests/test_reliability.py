@@ -269,7 +269,9 @@ OPTION_CASES = [
     ("bench-fps-views-0", "bench fps {run} --views 0", "--views"),
     ("bench-fps-rounds-0", "bench fps {run} --rounds 0", "--rounds"),
     ("bench-fps-model-missing", "bench fps {tmp}/nothing", "no such file"),
-    ("bench-train-lego-needs-data", "bench train-lego", "lego dataset"),
+    ("bench-quality-needs-datasets", "bench quality", "required: DATASETS"),
+    ("bench-quality-seeds-0", "bench quality {scene} --seeds 0", "--seeds"),
+    ("bench-popping-needs-models", "bench popping", "required: MODELS"),
     ("bench-unknown", "bench speed", "invalid choice"),
     # fetch-weights
     ("fetch-weights-archive-missing", "fetch-weights --archive {tmp}/nothing.tar.gz", "no such file"),

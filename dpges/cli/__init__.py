@@ -130,9 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     if ns.command == "bench" and getattr(ns, "which", None) is None:
-        build_parser(only="bench", which="*").parse_args(["bench", "--help"])
+        build_parser(only="bench").parse_args(["bench", "--help"])
         return 0
     errors.install_sigterm()
+    label = f"{ns.command} {ns.which}" if ns.command == "bench" else ns.command  # "dpges bench quality: error: ..."
     try:
         cfg_cls, run = _load(ns.command, getattr(ns, "which", None))
         cfg = dataclass_from_args(cfg_cls, ns)
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     except OptionError as exc:  # a usage error, like argparse's own: exit 2 before any work
         if debug:
             raise
-        print(f"dpges {ns.command}: error: {exc}", file=sys.stderr)
+        print(f"dpges {label}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         print("dpges: interrupted", file=sys.stderr)
@@ -148,16 +149,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(run(cfg) or 0)
     except KeyboardInterrupt as exc:
-        print(f"dpges {ns.command}: {'terminated' if isinstance(exc, errors.Terminated) else 'interrupted'}",
+        print(f"dpges {label}: {'terminated' if isinstance(exc, errors.Terminated) else 'interrupted'}",
               file=sys.stderr)
         return errors.exit_code(exc)
     except Exception as exc:
         if debug:
             raise
         if errors.is_expected(exc):
-            print(f"dpges {ns.command}: error: {errors.describe(exc)}", file=sys.stderr)
+            print(f"dpges {label}: error: {errors.describe(exc)}", file=sys.stderr)
         else:
-            print(f"dpges {ns.command}: internal error ({type(exc).__name__}: {errors.describe(exc)}); "
+            print(f"dpges {label}: internal error ({type(exc).__name__}: {errors.describe(exc)}); "
                   "rerun with --debug for the traceback and please report it", file=sys.stderr)
         return 1
 
