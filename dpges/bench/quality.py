@@ -72,6 +72,9 @@ PAPER: dict[str, tuple[Optional[float], Optional[float], str]] = {
     "sh-colour": (27.98, 0.195, "Mip360 Table 4 (Base w/ MCMC), Full 28.11 / 0.196"),
 }
 
+#: test views of the hand-over PSNR (dpges.train.pipeline.HANDOVER_VIEWS)
+HANDOVER = 20
+
 #: the metrics aggregated over seeds: name -> higher is better
 METRICS = {"psnr": True, "ssim": True, "lpips_vgg": False, "lpips_alex": False}
 
@@ -219,6 +222,10 @@ def run_one(cfg: QualityConfig, data: Path, variant: str, seed: int, root: Path)
                                                 "storage_mb", "num_views")})
         row["train_minutes"] = {k: (v.get("seconds") or 0.0) / 60.0 for k, v in stages.items()}
         row["reused_stages"] = sorted(k for k, v in stages.items() if v.get("reused_from"))
+        row["handover_psnr"] = {k: v for k, v in (("A", stages.get("A", {}).get("test_psnr")),
+                                                  ("B", stages.get("B", {}).get("test_psnr")),
+                                                  ("C start", stages.get("C", {}).get("test_psnr_start")),
+                                                  ("C", stages.get("C", {}).get("test_psnr"))) if v is not None}
         row["config"] = json.loads((run / "config.json").read_text())
         if cfg.fps:
             try:
@@ -251,6 +258,9 @@ def aggregate(rows: list[dict]) -> dict:
     fps = [r["fps_1080p"]["fps"] for r in ok if (r.get("fps_1080p") or {}).get("fps") is not None]
     agg["fps_1080p"] = statistics.median(fps) if fps else None
     agg["reused_stages"] = sorted({s for r in ok for s in r.get("reused_stages", [])})
+    points = sorted({k for r in ok for k in r.get("handover_psnr", {})}, key=["A", "B", "C start", "C"].index)
+    agg["handover_psnr"] = {k: statistics.fmean(r["handover_psnr"][k] for r in ok if k in r.get("handover_psnr", {}))
+                            for k in points}
     return agg
 
 
@@ -292,6 +302,7 @@ def table_rows(table: dict) -> list[dict]:
             **{f"minutes_{k}": agg["train_minutes"].get(k) for k in ("A", "B", "C")},
             "surfels": agg["n_surfels"], "gaussians": agg["n_gaussians"], "storage_mb": agg["storage_mb"],
             "fps_1080p_gl": agg["fps_1080p"], "reused_stages": " ".join(agg["reused_stages"]),
+            **{f"handover_{k.replace(' ', '_')}": agg.get("handover_psnr", {}).get(k) for k in ("A", "B", "C start", "C")},
             "paper_psnr": paper[0], "paper_lpips": paper[1], "paper_source": paper[2],
             "failed": "; ".join(agg["failed"]),
         })
@@ -316,6 +327,9 @@ def format_markdown(table: dict) -> str:
              f"| variant | seeds | PSNR | SSIM | LPIPS-VGG | LPIPS-Alex | vs {ref}: PSNR / LPIPS-VGG | min A/B/C | "
              "surfels | Gaussians | MB | FPS 1080p | paper PSNR / LPIPS |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines_handover = ["", f"Hand-over PSNR (mean over seeds, first {HANDOVER} test views, each stage with its own "
+                      "renderer): where runs part ways.", "", "| variant | end of A | end of B | start of C | end of C |",
+                      "|---|---|---|---|---|"]
     for row, (v, agg) in zip(table_rows(table), table["variants"].items()):
         mins = "/".join(_f(row[f"minutes_{k}"], ".1f") if row[f"minutes_{k}"] else "–" for k in ("A", "B", "C"))
         if agg["reused_stages"]:
@@ -328,7 +342,9 @@ def format_markdown(table: dict) -> str:
                      f"{row['vs_ref_psnr']} / {row['vs_ref_lpips_vgg']} | {mins} | {_f(row['surfels'], '.0f')} | "
                      f"{_f(row['gaussians'], '.0f')} | {_f(row['storage_mb'], '.1f')} | "
                      f"{_f(row['fps_1080p_gl'], '.1f')} | {paper} |")
-    return "\n".join(lines) + "\n"
+        lines_handover.append(f"| {v} | " + " | ".join(_f(row[f'handover_{k}'], '.2f')
+                                                      for k in ("A", "B", "C_start", "C")) + " |")
+    return "\n".join(lines + lines_handover) + "\n"
 
 
 def _write_tables(folder: Path, table: dict) -> None:

@@ -261,6 +261,9 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
                     log.write(stage=name, event="resumed", iter=stage.iteration)
                 else:
                     stage = _make_stage(name, rcfg, data, device, results)
+                    if name == "C":  # the hand-over: how much of stages A/B's quality survives into C
+                        info["test_psnr_start"] = handover_psnr(stage, data)
+                        log.write(stage=name, event="handover", test_psnr=info["test_psnr_start"])
 
                 def checkpoint(stage=stage, ck=ck, info=info):
                     save_checkpoint(ck, {"state": stage.state_dict(), "rng": rng_state(), "stage": stage.name})
@@ -297,6 +300,8 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
                     checkpoint()
                     interrupted = interrupted or budget is not None
                     break
+                info["test_psnr"] = handover_psnr(stage, data)
+                log.write(stage=name, event="test_psnr", test_psnr=info["test_psnr"])
                 checkpoint()
                 results[name] = stage.result()
                 save_checkpoint(res_path, {"result": results[name]})
@@ -318,6 +323,25 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     summary["interrupted"] = interrupted
     summary["signal"] = intr.signum
     return summary
+
+
+#: test views of the hand-over check (the first ones of the dataset's test split)
+HANDOVER_VIEWS = 20
+
+
+def handover_psnr(stage, data, n: int = HANDOVER_VIEWS) -> float | None:
+    """Mean test PSNR of ``stage``'s current state over the first ``n`` test views, each stage
+    drawn by its own renderer (A: 2DGS, B: sorted 3DGS, C: DP-GES), clamped to [0, 1] as eval
+    does; None without test views.  Recorded in stages.json at the end of every stage and at the
+    start of stage C (``test_psnr`` / ``test_psnr_start``), so the stage where runs of different
+    seeds or machines part ways is visible (METHOD.md §17)."""
+    from .common import psnr_of
+
+    views = data.test[:n]
+    if not views:
+        return None
+    vals = [psnr_of(stage.preview(v.camera).clamp(0.0, 1.0), data.image(v).to(stage.device)) for v in views]
+    return float(sum(min(v, 100.0) for v in vals) / len(vals))
 
 
 def _stage_names(cfg: TrainConfig) -> list[str]:

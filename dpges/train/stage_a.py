@@ -301,6 +301,22 @@ class StageA:
                              means2d_grad_sink=sink, backend=self.cfg.backend)
         return out, proj
 
+    @torch.no_grad()
+    def preview(self, camera) -> Tensor:
+        """(H,W,3) render of any camera (a test view) at the active SH degree, for the hand-over
+        check of ``dpges.train.pipeline``; changes no state."""
+        V = camera.viewmat(self.device, torch.float32)
+        K = camera.K_tensor(self.device, torch.float32)
+        f = self.store.prefix(PREFIX)
+        deg = self.schedule.sh_degree_at(self.iteration, self.max_sh)
+        proj = project_surfels(f["means"], f["quats"], torch.exp(f["log_scales"]), V, K, camera.width, camera.height,
+                               near=NEAR, cutoff=CUTOFF, backend=self.cfg.backend)
+        sh = torch.cat([f["sh_dc"], f["sh_rest"]], 1)
+        colours = sh_colour(sh, view_dirs(f["means"], camera_position(V)), deg, backend=self.cfg.backend)
+        return rasterize_2dgs(proj.transmats, colours, torch.sigmoid(f["opacity_raw"]), proj.depths, proj.means2d,
+                              proj.radii, proj.normals, proj.valid, camera.width, camera.height,
+                              background=self.background, backend=self.cfg.backend).color
+
     def _surface_depth(self, out: Raster2DGSOutput) -> Tensor:
         return out.depth_median if self.data.bounded else out.depth_expected
 

@@ -218,6 +218,11 @@ class StageB:
                              camera.width, camera.height, background=self.background, backend=self.cfg.backend)
         return out, op, scales
 
+    @torch.no_grad()
+    def preview(self, camera) -> torch.Tensor:
+        """(H,W,3) render of any camera (a test view) for the hand-over check; changes no state."""
+        return self.render(camera)[0].color
+
     # -- one iteration -----------------------------------------------------------------------
     def step(self) -> dict:
         store = self.store

@@ -169,6 +169,11 @@ class StageC:
                             self.background, self.options(return_score=return_score, return_maps=return_maps))
 
     # -- one iteration -----------------------------------------------------------------------
+    @torch.no_grad()
+    def preview(self, camera) -> torch.Tensor:
+        """(H,W,3) render of any camera (a test view) for the hand-over check; changes no state."""
+        return self.render(camera).color
+
     def step(self) -> dict:
         cfg, store = self.cfg, self.store
         j = self.iteration
