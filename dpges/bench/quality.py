@@ -353,7 +353,7 @@ def _write_tables(folder: Path, table: dict) -> None:
     def atomic_write_text(path: Path, text: str) -> None:
         atomic_write_bytes(path, text.encode())
 
-    atomic_write_json(folder / "table.json", json_safe(table))
+    atomic_write_json(folder / "table.json", json_safe({**table, "order": list(table["variants"])}), sort_keys=False)
     rows = table_rows(table)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))

@@ -762,11 +762,10 @@ def _guard(build, notes: _Notes, what: str) -> str:
 
 def _ordered(table: dict) -> dict:
     """The table with its variants in display order: the reference first, then the order of
-    quality.VARIANTS (table.json is written with sorted keys, so the command line's order is lost),
-    unknown names last, sorted."""
+    the command line's (table.json's ``order``; older files: quality.VARIANTS), unknown names last, sorted."""
     from dpges.bench.quality import VARIANTS
 
-    known = list(VARIANTS)
+    known = [v for v in table.get("order", []) if v in table["variants"]] + list(VARIANTS)  # the command line's
     ref = table.get("reference")
     if ref not in table["variants"]:
         ref = next(iter(table["variants"]))
