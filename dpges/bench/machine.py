@@ -38,7 +38,11 @@ def machine_info(threads: int | None = None) -> dict:
 
     model, flags = _cpuinfo()
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    return {"cpu": model, "isa": flags, "cores": os.cpu_count(), "threads": threads or torch.get_num_threads(),
+    from dpges.kernels._build import CXX_FLAGS
+
+    build = "-march=native" if "-march=native" in CXX_FLAGS else "generic x86-64 (DPGES_NO_NATIVE=1)"
+    return {"cpu": model, "isa": flags, "kernel_build": build, "cores": os.cpu_count(),
+            "threads": threads or torch.get_num_threads(),
             "gpu": gpu, "os": f"{platform.system()} {platform.release()}", "python": platform.python_version(),
             "torch": torch.__version__}
 

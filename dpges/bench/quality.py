@@ -314,7 +314,8 @@ def format_markdown(table: dict) -> str:
     mach = table["machine"]
     lines = [f"# {table['dataset']} — dpges bench quality", "",
              f"Preset `{table['preset']}`, {table['test_views']} test views, seeds 0..{table['seeds'] - 1}; "
-             f"{mach['cpu']} ({', '.join(mach['isa']) or 'no ISA flags'}), {mach['cores']} cores, "
+             f"{mach['cpu']} ({', '.join(mach['isa']) or 'no ISA flags'}; kernels {mach.get('kernel_build', '?')}), "
+             f"{mach['cores']} cores, "
              f"{mach['threads']} threads, GPU: {mach['gpu'] or 'none'}; dpges {table['revision']['dpges']} "
              f"git {str(table['revision']['git'])[:10]}{' (dirty)' if table['revision']['dirty'] else ''}; "
              f"{table['date']}.", "",
