@@ -105,3 +105,36 @@ def test_baseline_models_eval_and_refuse_the_gl_viewer(baseline_runs, capsys):
     assert "3dgs baseline model" in err and "dpges render" in err
     assert main(["eval", str(run), "--renderer", "gl", "--no-lpips"]) == 1
     assert "3dgs baseline model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--mode", "3dgs", "--init-b", "splats"], "no stage A to take splats from"),
+    (["--mode", "3dgs", "--geo"], "no surfels"),
+    (["--mode", "2dgs", "--colour", "sb"], "SH colour"),
+    (["--mode", "3dgs", "--num-layers", "2"], "--num-layers"),
+])
+def test_options_a_baseline_cannot_honour_are_refused(tiny_scene, tmp_path, capsys, args, needle):
+    assert main(["train", str(tiny_scene), str(tmp_path / "o"), *args]) == 2
+    assert needle in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_baseline_resume_resolves_the_iterations_as_the_run_did(tiny_scene, tmp_path, capsys):
+    from dpges.train.pipeline import train
+
+    out = tmp_path / "b"
+    args = ["--mode", "2dgs", "--preset", "tiny", "--iters-a", "30", "--iters-b", "10", "--iters-c", "10",
+            "--budget", "600", "--threads", "1"]
+    cfg = TrainConfig(data=tiny_scene, out=out, mode="2dgs", preset="tiny", iters_a=30, iters_b=10, iters_c=10,
+                      budget=600, threads=1)
+    assert not train(cfg, max_iterations=20, progress=False)["finished"]
+    assert main(["train", str(tiny_scene), str(out), *args, "--resume"]) == 0  # 50 = 30 + 10 + 10 either way
+    assert json.loads((out / "stages.json").read_text())["A"]["iterations"] == 50
+    capsys.readouterr()
+    assert main(["train", str(tiny_scene), str(out), "--resume", "--iters-a", "31"]) == 1
+    err = capsys.readouterr().err  # B and C come from the tiny preset here: 31 + 120 + 150
+    assert "--iters-a 31 (= 301 in mode 2dgs) (the run has 50)" in err
+
+
+def test_arguments_after_double_dash_are_refused_where_not_taken(tiny_scene, tmp_path, capsys):
+    assert main(["bench", "quality", str(tiny_scene), "--out", str(tmp_path), "--", "--seeds", "1"]) == 2
+    assert "not taken by this command" in capsys.readouterr().err

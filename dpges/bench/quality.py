@@ -12,7 +12,8 @@ machine).
 Runs are resumable (an interrupted one continues with ``--resume``), finished ones are skipped,
 a failed one is a row saying why.  Variants that share stages with the full model of the same
 seed take them over (``dpges train --reuse-stages``): the layer / loss / switch ablations
-train only stage C, base and ges start after stage A.
+train only stage C; base, ges and ges-dens start after stage A; sh-colour retrains B and C
+(stage B's colour model changes).
 
 Claims: a variant is "better" or "worse" than the reference (the first variant, normally full)
 only where the difference of the means exceeds both spreads; otherwise "within spread"; with one
@@ -163,7 +164,9 @@ def _fps_1080p(run: Path, views: int) -> dict:
 
     cache = run / "bench" / "quality_fps.json"
     if cache.exists():
-        return json.loads(cache.read_text())
+        cached = json.loads(cache.read_text())
+        if cached.get("views") == views or cached.get("fps") is None and "views" not in cached:
+            return cached
     opened = open_model(run, quiet=True)
     if opened.settings.kind != "dpges":
         return {"fps": None, "note": f"{opened.settings.kind}: sorted baseline, no OpenGL renderer"}
@@ -204,6 +207,12 @@ def run_one(cfg: QualityConfig, data: Path, variant: str, seed: int, root: Path)
         if not (run / "model.ply").exists():
             print(f"dpges bench quality: {dataset_name(data)} / {variant} / seed {seed}: training {run}",
                   file=sys.stderr)
+            from dpges.atomic import atomic_write_json
+            from dpges.bench.machine import code_revision, machine_info
+
+            run.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(run / "machine.json", {"machine": machine_info(cfg.threads or None),
+                                                      "revision": code_revision()})
             summary = train(tcfg, progress=cfg.progress)
             if not summary["finished"]:
                 raise KeyboardInterrupt
@@ -227,6 +236,9 @@ def run_one(cfg: QualityConfig, data: Path, variant: str, seed: int, root: Path)
                                                   ("C start", stages.get("C", {}).get("test_psnr_start")),
                                                   ("C", stages.get("C", {}).get("test_psnr"))) if v is not None}
         row["config"] = json.loads((run / "config.json").read_text())
+        where = json.loads((run / "machine.json").read_text()) if (run / "machine.json").exists() else {}
+        row["machine"] = where.get("machine", "not recorded (trained outside dpges bench quality)")
+        row["revision"] = where.get("revision", "not recorded")
         if cfg.fps:
             try:
                 row["fps_1080p"] = _fps_1080p(run, cfg.fps_views)

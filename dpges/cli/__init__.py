@@ -8,6 +8,7 @@ stays fast (torch takes seconds to import).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import inspect
 import sys
@@ -132,6 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     if ns.command == "bench" and getattr(ns, "which", None) is None:
         build_parser(only="bench").parse_args(["bench", "--help"])
         return 0
+    if passthrough and "args" not in {f.name for f in dataclasses.fields(_load(ns.command, getattr(ns, "which", None))[0])}:
+        what = f"{ns.command} {ns.which}" if ns.command == "bench" else ns.command
+        print(f"dpges {what}: error: arguments after `--` ({' '.join(passthrough)}) are not taken by this command; "
+              f"give them as options (see dpges {what} --help)", file=sys.stderr)
+        return 2
     errors.install_sigterm()
     label = f"{ns.command} {ns.which}" if ns.command == "bench" else ns.command  # "dpges bench quality: error: ..."
     try:

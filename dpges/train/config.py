@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-from dpges.configs import OptionError, validate_config
+from dpges.configs import OptionError, option_name, validate_config
 
 PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
@@ -259,7 +259,10 @@ class TrainConfig:
             for k, v in src.items():
                 if values.get(k) is None:
                     values[k] = v
-        if values["lambda_scale"] is None:
+        if self.mode in BASELINE_STAGE:  # the stages a baseline skips: their options stay unset (none)
+            for k in _unused_options(self.mode):
+                values[k] = None
+        if values["lambda_scale"] is None and self.mode not in BASELINE_STAGE:
             values["lambda_scale"] = 1e-5 if (bounded is None or bounded) else 5e-5
         cfg = TrainConfig(**values)
         cfg.validate(paths=False)
@@ -286,6 +289,18 @@ class TrainConfig:
                 check_resolution(self.resolution)
             except DatasetError as exc:
                 raise OptionError(str(exc)) from None
+        if self.mode == "3dgs" and self.init_b == "splats":
+            raise OptionError("--init-b splats: mode 3dgs has no stage A to take splats from; it starts from the "
+                              "dataset's points (leave --init-b out)")
+        if self.mode == "3dgs" and self.geo:
+            raise OptionError("--geo: mode 3dgs has no surfels (no stage A or C) to regularise; leave --geo out")
+        if self.mode == "2dgs" and self.colour == "sb":
+            raise OptionError("--colour sb: mode 2dgs trains stage A, whose splats use SH colour; leave --colour out")
+        if self.mode in BASELINE_STAGE:
+            unused = sorted(k for k in _unused_options(self.mode) if getattr(self, k) is not None)
+            if unused:
+                raise OptionError(f"{', '.join(option_name(k) for k in unused)}: option(s) of a stage mode {self.mode} "
+                                  f"does not train (it trains stage {', '.join(STAGES[self.mode])} only); leave them out")
         if self.iters_a == 0 and "A" in STAGES[self.mode]:
             raise OptionError(f"--iters-a 0: mode {self.mode} needs stage A (its surfels); give it at least 1 iteration")
         if Path(self.out).exists() and not Path(self.out).is_dir():
@@ -304,6 +319,11 @@ _STAGE_OPTIONS = {
           "surfel_scale_c", "lambda_scale", "eps_recompute_at", "split_every", "add_every", "prune_surfels_every",
           "gaussian_init"},
 }
+
+
+def _unused_options(mode: str) -> set[str]:
+    """The options only read by stages ``mode`` does not train."""
+    return {k for st, names in _STAGE_OPTIONS.items() if st not in STAGES[mode] for k in names}
 
 
 def _uses(name: str, stages: tuple[str, ...]) -> bool:

@@ -33,7 +33,7 @@ from dpges.data.reader_options import reader_options
 
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .common import Progress, RunLog
-from .config import STAGES, TrainConfig
+from .config import BASELINE_STAGE, STAGES, TrainConfig
 from .densify import TrainingError
 
 #: options that may differ on --resume and are applied (they do not change the result's maths;
@@ -77,7 +77,13 @@ def _load_config(cfg: TrainConfig, out: Path) -> TrainConfig:
             raise TrainingError(f"--resume: {path} has options this version does not know ({', '.join(unknown)}); "
                                 "resume it with the dpges version that started it")
         given = config_to_dict(cfg)
-        diffs = [f"{option_name(k)} {_show(given[k])} (the run has {_show(saved.get(k))})"
+        typed = dict(given)
+        given.update(_baseline_iterations(cfg, saved, names))
+
+        def shown(k):  # a baseline's iterations: what was typed and what it resolves to
+            return _show(typed[k]) + (f" (= {given[k]} in mode {saved['mode']})" if typed[k] != given[k] else "")
+
+        diffs = [f"{option_name(k)} {shown(k)} (the run has {_show(saved.get(k))})"
                  for k in sorted(given_options(cfg) - RUNTIME_FIELDS) if k in saved and given[k] != saved[k]]
         if diffs:
             raise TrainingError(
@@ -99,6 +105,24 @@ def _load_config(cfg: TrainConfig, out: Path) -> TrainConfig:
         raise TrainingError(f"{out} already holds a training run (config.json); pass --resume to continue it, "
                             "or choose another output folder")
     return cfg
+
+
+def _baseline_iterations(cfg: TrainConfig, saved: dict, names: set) -> dict:
+    """A baseline run (3dgs, 2dgs) saves its stage lengths resolved (A + B + C in its one stage):
+    the --iters-a/-b/-c given on --resume are resolved the same way before they are compared."""
+    iters = {"iters_a", "iters_b", "iters_c"}
+    typed = given_options(cfg) & iters
+    if saved.get("mode") not in BASELINE_STAGE or not typed or ("mode" in given_options(cfg) and cfg.mode != saved["mode"]):
+        return {}
+    probe = {k: saved[k] for k in names if k in saved}
+    probe.update({k: (getattr(cfg, k) if k in typed else None) for k in iters})
+    probe.update(data=Path(cfg.data), out=Path(cfg.out), undistort_dir=saved.get("undistort_dir"),
+                 reuse_stages=None)
+    try:
+        resolved = TrainConfig(**probe).resolve(bounded=True)
+    except (TypeError, ValueError):
+        return {}
+    return {k: getattr(resolved, k) for k in typed}
 
 
 def _show(v) -> str:

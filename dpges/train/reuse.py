@@ -5,8 +5,8 @@ base and ges share stage A).
 
 A stage's result depends only on the options it reads (``STAGE_READS``) and on the dataset, and
 each stage seeds its own generators from ``--seed`` (stage_a/b/c), so a reused result is the one
-this run would have computed on the machine that computed it (the thread count and instruction
-set can change float summation order, as they can between any two runs).  The stage key is
+this run would have computed with the build that computed it (training is bit-identical across
+thread counts; another instruction set rounds differently, docs/METHOD.md §17).  The stage key is
 checked by ``tests/test_reuse.py``: the options a stage actually reads while it trains must all
 be in its key.
 """
@@ -84,12 +84,17 @@ def adopt_stages(cfg, out: Path, names: list[str], stages_info: dict) -> list[st
         res = src / "checkpoints" / f"stage_{name}_result.pt"
         if stage_key(src_cfg, name) != stage_key(mine, name) or not res.exists():
             break
-        tmp = dst.with_name(f".{dst.name}.reuse.tmp")
-        shutil.copyfile(res, tmp)
-        tmp.replace(dst)
+        # the stage's last state too (``dpges mesh --surfels stage-a`` reads stage A's), then its result
+        for f in (src / "checkpoints" / f"stage_{name}.pt", res):
+            if f.exists():
+                target = out / "checkpoints" / f.name
+                tmp = target.with_name(f".{target.name}.reuse.tmp")
+                shutil.copyfile(f, tmp)
+                tmp.replace(target)
         theirs = src_stages.get(name, {})
         stages_info[name] = {"done": True, "iterations": theirs.get("iterations"), "seconds": theirs.get("seconds", 0.0),
-                             "reused_from": str(src)}
+                             "reused_from": str(src),
+                             **{k: theirs[k] for k in ("test_psnr", "test_psnr_start") if k in theirs}}
         atomic_write_json(out / "stages.json", stages_info)
         print(f"dpges train: stage {name} reused from {src} (the options it reads agree)", file=sys.stderr)
         taken.append(name)
