@@ -88,6 +88,12 @@ def test_variant_reusing_stages_equals_a_fresh_run(tiny_scene, tmp_path):
     for x, y in ((a.gaussians.means, b.gaussians.means), (a.surfels.means, b.surfels.means),
                  (a.gaussians.sh, b.gaussians.sh)):
         assert torch.equal(x, y)
+    # training is bit-identical across thread counts (METHOD.md §17): 2 threads give the 1-thread result
+    two = tmp_path / "full_2threads"
+    train(TrainConfig(data=tiny_scene, out=two, **{**SMALL, "threads": 2}), progress=False)
+    c1 = load_checkpoint(src / "checkpoints" / "stage_C_result.pt")["result"]
+    c2 = load_checkpoint(two / "checkpoints" / "stage_C_result.pt")["result"]
+    assert torch.equal(c1.gaussians.means, c2.gaussians.means) and torch.equal(c1.surfels.sh, c2.surfels.sh)
     # a variant that changes stage A's options trains everything
     other = tmp_path / "seed1"
     train(TrainConfig(data=tiny_scene, out=other, seed=1, reuse_stages=src, **{**SMALL, "iters_c": 1}), progress=False)
