@@ -28,6 +28,8 @@ BENCH_COMMANDS: dict[str, tuple[str, str, str, str]] = {
                 "temporal consistency (FLIP after exact-flow warping) of models along a smooth path"),
     "report": ("dpges.bench.report", "ReportConfig", "run_report",
                "one self-contained HTML page of the quality tables, curves, images and popping"),
+    "train-profile": ("dpges.bench.train_profile", "ProfileConfig", "run_train_profile",
+                      "where a training iteration's time goes, per stage and thread count"),
     "fps": ("dpges.cli.bench", "BenchConfig", "run_bench", "frames per second of the OpenGL renderer for a model"),
     "kernels": ("dpges.cli.bench", "BenchConfig", "run_bench",
                 "rasterizer speed and memory, PyTorch reference vs compiled kernels"),
