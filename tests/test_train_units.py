@@ -175,3 +175,12 @@ def test_stage_c_handover_scales_and_learning_rates():
     # surfel and colour rates are not scaled
     assert cpu.store.get_lr("s.means") == paper.store.get_lr("s.means")
     assert cpu.store.get_lr("g.sh_dc") == paper.store.get_lr("g.sh_dc")
+    # surfel log-scales: 5e-4 in every preset (METHOD.md §17.1), Gaussians keep 3DGS's 5e-3;
+    # the option reaches the optimiser, 0 freezes the surfel scales
+    for stage in (paper, cpu):
+        assert stage.store.get_lr("s.log_scales") == pytest.approx(5e-4)
+        assert stage.store.get_lr("g.log_scales") == pytest.approx(5e-3)
+    frozen, _ = _handover_stage(preset="cpu", lr_surfel_scale_c=0.0)
+    assert frozen.store.get_lr("s.log_scales") == 0.0
+    fast, _ = _handover_stage(preset="cpu", lr_surfel_scale_c=5e-3)
+    assert fast.store.get_lr("s.log_scales") == pytest.approx(5e-3)

@@ -38,7 +38,8 @@ PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
                   init_points=100_000, cap_a=1_000_000,
                   densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
-                  prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0, init_b="points"),
+                  prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0, init_b="points",
+                  lr_surfel_scale_c=5e-4),
     # cpu: measured on lego 200x200 (stage C of benchmarks/train_lego.py): stage A is cheap and
     # decides the surfels (2000 -> 3500 iterations: 2DGS test PSNR 28.7 -> 30.0 dB), stage C keeps
     # improving past 2500 (28.7 -> 29.1 dB at 4000), stage B costs most per iteration.  Stage B
@@ -48,11 +49,13 @@ PRESETS: dict[str, dict] = {
     "cpu": dict(iters_a=4_000, iters_b=1_500, iters_c=8_000, budget=50_000, checkpoint_every=500,
                 init_points=20_000, cap_a=25_000,
                 densify_until_a=3_000, eps_recompute_at=1_000, split_every=1_000, add_every=500,
-                prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),
+                prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats",
+                lr_surfel_scale_c=5e-4),
     "tiny": dict(iters_a=400, iters_b=120, iters_c=150, budget=4_000, checkpoint_every=60,
                  init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
-                 prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats"),
+                 prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats",
+                 lr_surfel_scale_c=5e-4),
 }
 
 MODES: dict[str, dict] = {
@@ -156,6 +159,11 @@ class TrainConfig:
     lr_scale_c: Optional[float] = field(default=None, metadata={"gt": 0})
     """Multiplier on the stage-C learning rates of Gaussian positions and opacities (1 for paper, >1
     for short schedules, whose few iterations cannot move them far enough otherwise)."""
+    lr_surfel_scale_c: Optional[float] = field(default=None, metadata={"min": 0})
+    """Stage-C learning rate of the surfel log-scales.  The surfel-scale gradient misses the
+    discontinuous effects of a growing disc (its support edge, the layer slots, the Gaussians it
+    culls); at the spec's 5e-3 surfels grew by it and the full model lost 1-2 dB on lego
+    (docs/METHOD.md §17.1)."""
     surfel_scale_c: Optional[float] = field(default=None, metadata={"gt": 0})
     """Multiply the stage-A surfel scales when stage C starts (paper 1 = copy them).
     A 2DGS splat of opacity 0.9 falls below alpha 0.5 at 1.1 sigma, the w = 30 disc stays opaque to
@@ -316,6 +324,7 @@ _STAGE_OPTIONS = {
     "A": {"cap_a", "densify_until_a"},
     "B": {"init_b"},
     "C": {"num_layers", "rim_weight", "trans_grad", "split", "eps_smooth", "contrib_prune", "lr_scale_c",
+          "lr_surfel_scale_c",
           "surfel_scale_c", "lambda_scale", "eps_recompute_at", "split_every", "add_every", "prune_surfels_every",
           "gaussian_init"},
 }

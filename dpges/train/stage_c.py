@@ -133,10 +133,23 @@ class StageC:
     def _lrs(self, t: dict) -> dict[str, float]:
         ext, k = self.extent, self.lr_scale
         lrs = {"s.means": 1.6e-6 * ext, "g.means": self._g_means_lr(0),
-               "s.quats": 1e-3, "g.quats": 1e-3, "s.log_scales": 5e-3, "g.log_scales": 5e-3,
+               "s.quats": 1e-3, "g.quats": 1e-3, "s.log_scales": self._surfel_scale_lr(), "g.log_scales": 5e-3,
                "g.opacity_raw": 2.5e-4 * k, "s.sh_dc": 2.5e-3, "g.sh_dc": 2.5e-3,
                "s.sh_rest": 1.25e-4, "g.sh_rest": 1.25e-4, "s.sb": 2.5e-3, "g.sb": 2.5e-3}
         return {k: v for k, v in lrs.items() if k in t}
+
+    def _surfel_scale_lr(self) -> float:
+        """Surfel log-scale lr (``cfg.lr_surfel_scale_c``, 5e-4 in every preset; METHOD.md §17.1).
+
+        The scale gradient sees alpha = min(1, w G) only where it is not clamped, and none of the
+        discrete effects of a growing disc: its support edge G = 1/255 (where alpha jumps from
+        w/255 = 0.12 to 0), the three layer slots it takes from surfels behind it, the Gaussians
+        its opaque interior culls.  On lego a finite step along the surfels' own 500-iteration
+        change raised the training loss ~300x more than the gradient predicted; at the spec's 5e-3
+        a few hundred surfels grew that way and training PSNR fell by 2 dB in the last 20 % of the
+        stage, after densification had stopped."""
+        lr = self.cfg.lr_surfel_scale_c
+        return 5e-3 if lr is None else float(lr)
 
     def _g_means_lr(self, j: int) -> float:
         """Gaussian position lr at iteration j: 1.6e-5 -> 1.6e-6 (x extent x lr_scale), exponential."""
