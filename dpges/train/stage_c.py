@@ -29,6 +29,11 @@ dB after 3500 iterations), which stage C has to win back: see benchmarks/results
 Starting stage B from stage A's splats (``init_b``) raised the hand-over render to 25.5 dB and the
 final one (C 5000) from 29.75 to 30.52 dB; a longer stage C (8000) then gave 31.17 dB.
 
+Surfel scales learn at ``lr_surfel_scale_c`` = 5e-4 in every preset, a tenth of the spec's 5e-3
+(the surfel positions already learn at a tenth of the Gaussian rate): their gradient misses the
+discontinuous effects of a growing disc, and at 5e-3 the full model's training PSNR fell by 2 dB
+late in stage C on lego (METHOD.md §17.1; ``_surfel_scale_lr``).
+
 Coverage threshold: GES uses 4 px (synthetic) / 16 px (real) at its training resolution; we
 scale it by the image area relative to 800x800 (so at 200x200 only surfels that are never the
 first layer are pruned).  This scaling is our choice (the paper trains at full resolution).
