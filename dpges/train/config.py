@@ -34,12 +34,15 @@ from typing import Literal, Optional
 
 from dpges.configs import OptionError, option_name, validate_config
 
+#: stage-C surfel log-scale learning rate of every preset (a tenth of the spec's 5e-3; METHOD.md §17.1)
+LR_SURFEL_SCALE_C = 5e-4
+
 PRESETS: dict[str, dict] = {
     "paper": dict(iters_a=20_000, iters_b=20_000, iters_c=25_000, budget=150_000, checkpoint_every=2_000,
                   init_points=100_000, cap_a=1_000_000,
                   densify_until_a=15_000, eps_recompute_at=4_000, split_every=2_000, add_every=1_000,
                   prune_surfels_every=1_000, sh_degree=3, lr_scale_c=1.0, surfel_scale_c=1.0, init_b="points",
-                  lr_surfel_scale_c=5e-4),
+                  lr_surfel_scale_c=LR_SURFEL_SCALE_C),
     # cpu: measured on lego 200x200 (stage C of benchmarks/train_lego.py): stage A is cheap and
     # decides the surfels (2000 -> 3500 iterations: 2DGS test PSNR 28.7 -> 30.0 dB), stage C keeps
     # improving past 2500 (28.7 -> 29.1 dB at 4000), stage B costs most per iteration.  Stage B
@@ -50,12 +53,12 @@ PRESETS: dict[str, dict] = {
                 init_points=20_000, cap_a=25_000,
                 densify_until_a=3_000, eps_recompute_at=1_000, split_every=1_000, add_every=500,
                 prune_surfels_every=500, sh_degree=3, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats",
-                lr_surfel_scale_c=5e-4),
+                lr_surfel_scale_c=LR_SURFEL_SCALE_C),
     "tiny": dict(iters_a=400, iters_b=120, iters_c=150, budget=4_000, checkpoint_every=60,
                  init_points=2_000, cap_a=3_000,
                  densify_until_a=90, eps_recompute_at=40, split_every=50, add_every=30,
                  prune_surfels_every=40, sh_degree=1, lr_scale_c=5.0, surfel_scale_c=0.6, init_b="splats",
-                 lr_surfel_scale_c=5e-4),
+                 lr_surfel_scale_c=LR_SURFEL_SCALE_C),
 }
 
 MODES: dict[str, dict] = {

@@ -29,10 +29,7 @@ dB after 3500 iterations), which stage C has to win back: see benchmarks/results
 Starting stage B from stage A's splats (``init_b``) raised the hand-over render to 25.5 dB and the
 final one (C 5000) from 29.75 to 30.52 dB; a longer stage C (8000) then gave 31.17 dB.
 
-Surfel scales learn at ``lr_surfel_scale_c`` = 5e-4 in every preset, a tenth of the spec's 5e-3
-(the surfel positions already learn at a tenth of the Gaussian rate): their gradient misses the
-discontinuous effects of a growing disc, and at 5e-3 the full model's training PSNR fell by 2 dB
-late in stage C on lego (METHOD.md §17.1; ``_surfel_scale_lr``).
+Surfel scales learn at ``lr_surfel_scale_c`` (5e-4, a tenth of the spec's 5e-3): see ``_surfel_scale_lr``.
 
 Coverage threshold: GES uses 4 px (synthetic) / 16 px (real) at its training resolution; we
 scale it by the image area relative to 800x800 (so at 200x200 only surfels that are never the
@@ -51,7 +48,7 @@ from dpges.scene.params import GaussianSet, Model, SurfelSet
 from dpges.scene.settings import RenderSettings
 
 from .common import ViewSampler, exp_lr, psnr_of
-from .config import TrainConfig
+from .config import LR_SURFEL_SCALE_C, TrainConfig
 from .convert import to_colour_model
 from .densify import (TrainingError, additions_per_call, new_gaussians_at, prune_gaussians_by_score, prune_surfels,
                       sample_error_pixels, split_large_gaussians)
@@ -154,7 +151,7 @@ class StageC:
         a few hundred surfels grew that way and training PSNR fell by 2 dB in the last 20 % of the
         stage, after densification had stopped."""
         lr = self.cfg.lr_surfel_scale_c
-        return 5e-3 if lr is None else float(lr)
+        return LR_SURFEL_SCALE_C if lr is None else float(lr)
 
     def _g_means_lr(self, j: int) -> float:
         """Gaussian position lr at iteration j: 1.6e-5 -> 1.6e-6 (x extent x lr_scale), exponential."""
