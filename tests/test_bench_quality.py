@@ -61,3 +61,19 @@ def test_quality_bench_writes_tables_and_reuses_runs(tiny_scene, tmp_path, capsy
 def test_unknown_variant_is_an_option_error(tiny_scene, tmp_path, capsys):
     assert main(["bench", "quality", str(tiny_scene), "--variants", "full", "nope", "--out", str(tmp_path)]) == 2
     assert "unknown nope" in capsys.readouterr().err
+
+
+def test_reader_options_reach_every_run(tmp_path, capsys):
+    """--resolution / --images / --test-every go into each run's TrainConfig (the real-capture tables
+    train at --resolution 4), and a resolution no reader takes is refused before anything trains."""
+    from dpges.bench.quality import QualityConfig, train_config
+
+    cfg = QualityConfig(datasets=(tmp_path,), resolution=4, images="images_2", test_every=5)
+    for variant in ("full", "ges", "3dgs"):
+        t = train_config(cfg, tmp_path, variant, 1, tmp_path / "run", None)
+        assert (t.resolution, t.images, t.test_every, t.seed) == (4, "images_2", 5, 1)
+    default = train_config(QualityConfig(datasets=(tmp_path,)), tmp_path, "full", 0, tmp_path / "run", None)
+    assert (default.resolution, default.images, default.test_every) == (-1, None, 8)
+    assert main(["bench", "quality", str(tmp_path), "--resolution", "3", "--out", str(tmp_path / "q")]) == 2
+    assert "--resolution 3" in capsys.readouterr().err
+    assert not (tmp_path / "q").exists()

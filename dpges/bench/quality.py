@@ -105,6 +105,13 @@ class QualityConfig:
     """Override stage C's iterations for every run."""
     budget: Optional[int] = field(default=None, metadata={"min": 1})
     """Override the primitive budget of every run."""
+    images: Optional[str] = None
+    """Image folder inside each scene, e.g. images_4 (as ``dpges train --images``)."""
+    resolution: int = field(default=-1, metadata={"min": -1})
+    """Training resolution of every run, as ``dpges train --resolution`` (3DGS's -r: 1, 2, 4, 8 or a
+    target width; -1: full size, capped at 1.6k width).  The real-capture tables use 4."""
+    test_every: int = field(default=8, metadata={"min": 0})
+    """Every N-th image is a test view (llffhold) on COLMAP/LLFF/Nerfstudio scenes."""
     out: Path = Path("dpges-bench/quality")
     """Output folder: runs under OUT/<dataset>/<variant>/seed<k>, tables in OUT/<dataset>/."""
     max_views: int = field(default=0, metadata={"min": 0})
@@ -132,6 +139,14 @@ class QualityConfig:
         if len(set(names)) != len(names):
             raise OptionError(f"DATASETS: two datasets share the folder name ({', '.join(names)}); their tables "
                               "would collide in OUT")
+        if self.resolution != -1:  # refused here, not as one failed row per run
+            from dpges.data.dataset import DatasetError
+            from dpges.data.resolution import check_resolution
+
+            try:
+                check_resolution(self.resolution)
+            except DatasetError as exc:
+                raise OptionError(str(exc)) from None
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise OptionError(f"--out {self.out} is a file; choose a folder")
 
@@ -148,7 +163,8 @@ def train_config(cfg: QualityConfig, data: Path, variant: str, seed: int, out: P
         if getattr(cfg, k) is not None:
             overrides[k] = getattr(cfg, k)
     return TrainConfig(data=Path(data), out=out, preset=cfg.preset, seed=seed, threads=cfg.threads,
-                       reuse_stages=reuse, **overrides)
+                       reuse_stages=reuse, images=cfg.images, resolution=cfg.resolution,
+                       test_every=cfg.test_every, **overrides)
 
 
 def _same_config(saved: dict, wanted: dict) -> list[str]:
