@@ -507,6 +507,25 @@ def test_demo_tiny_preset_on_the_default_scene(tmp_path):
     assert r.code == 0, r.err[-2000:]
     assert (tmp_path / "demo" / "run" / "model.ply").exists()
     assert (tmp_path / "demo" / "run" / "eval" / "metrics.json").exists()
+    # its 150-iteration stage C learns surfel scales at the spec's rate (dpges.cli.demo.surfel_scale_lr)
+    assert json.loads((tmp_path / "demo" / "run" / "config.json").read_text())["lr_surfel_scale_c"] == 5e-3
+
+
+def test_demo_surfel_scale_lr_follows_the_stage_c_length(tmp_path):
+    """Short stage C (the demo's 2000 iterations): the spec's 5e-3; the cpu preset's full 8000: the
+    preset's 5e-4 (left unset); a rate the caller chose is kept."""
+    from dpges.cli.demo import scaled_schedule, surfel_scale_lr
+    from dpges.train.config import LR_SURFEL_SCALE_C, TrainConfig
+
+    base = TrainConfig(data=tmp_path, out=tmp_path / "run", preset="cpu")
+    demo = surfel_scale_lr(scaled_schedule(base, 0.25))
+    assert demo.iters_c == 2000 and demo.lr_surfel_scale_c == 5e-3
+    full = surfel_scale_lr(scaled_schedule(base, 1.0))
+    assert full.lr_surfel_scale_c is None
+    assert full.resolve(bounded=True).lr_surfel_scale_c == LR_SURFEL_SCALE_C
+    assert surfel_scale_lr(scaled_schedule(base, 0.5)).lr_surfel_scale_c is None  # 4000: not short
+    chosen = TrainConfig(data=tmp_path, out=tmp_path / "run", preset="cpu", lr_surfel_scale_c=1e-4)
+    assert surfel_scale_lr(scaled_schedule(chosen, 0.25)).lr_surfel_scale_c == 1e-4
 
 
 # --------------------------------------------------------------------------------- signals

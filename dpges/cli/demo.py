@@ -69,6 +69,37 @@ def scaled_schedule(tcfg, factor: float):
     return dataclasses.replace(tcfg, **{k: max(1, round(p[k] * factor)) for k in _SCHEDULE_FIELDS})
 
 
+#: the spec's stage-C surfel log-scale learning rate, which the demo's short stage C keeps
+SPEC_LR_SURFEL_SCALE_C = 5e-3
+#: stage C this short (or shorter) learns surfel scales at the spec's rate
+SHORT_STAGE_C = 2000
+
+
+def surfel_scale_lr(tcfg):
+    """``tcfg`` with the spec's surfel-scale lr (5e-3) when its stage C has at most
+    ``SHORT_STAGE_C`` iterations and no rate was chosen; otherwise unchanged (the preset's 5e-4).
+
+    The presets learn surfel scales at a tenth of the spec's rate because at 5e-3 surfels drift
+    towards sizes their gradient does not see the cost of, which took lego's full model down by
+    1-2 dB after ~6400 stage-C iterations (docs/METHOD.md §17.1).  A stage C of 2000 iterations
+    ends long before that, and its surfels need the faster rate to fit at all: on the demo's scene
+    (stages A/B shared per seed, stage C only changed) 5e-4 / 2e-3 / 5e-3 gave 31.97 / 32.18 /
+    32.43 dB (seed 0) and 31.99 / 32.21 / 32.43 dB (seed 1), LPIPS-VGG 0.0155 / 0.0140 / 0.0127
+    and 0.0151 / 0.0144 / 0.0134.  Lengths between 2000 and 8000 are not measured."""
+    import dataclasses
+
+    if tcfg.lr_surfel_scale_c is not None:
+        return tcfg
+    iters_c = tcfg.iters_c
+    if iters_c is None:
+        from dpges.train.config import PRESETS
+
+        iters_c = PRESETS[tcfg.preset]["iters_c"]
+    if iters_c > SHORT_STAGE_C:
+        return tcfg
+    return dataclasses.replace(tcfg, lr_surfel_scale_c=SPEC_LR_SURFEL_SCALE_C)
+
+
 def run_demo(cfg: DemoConfig) -> int:
     import dataclasses
 
@@ -99,6 +130,8 @@ def run_demo(cfg: DemoConfig) -> int:
         tcfg = dataclasses.replace(tcfg, **overrides)
     elif overrides:  # a resumed demo keeps the run's schedule (dpges train --resume would refuse a change)
         print("      (--iters-* ignored: resuming the run in " f"{run_dir} with its own schedule)")
+    if not resume:  # a resumed run keeps the rate it was started with (config.json)
+        tcfg = surfel_scale_lr(tcfg)
     summary = train(tcfg)
     if not summary["finished"]:
         print(f"training stopped; run `dpges demo --out-dir {out}` again to resume")
