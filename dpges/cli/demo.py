@@ -83,9 +83,9 @@ def surfel_scale_lr(tcfg):
     towards sizes their gradient does not see the cost of, which took lego's full model down by
     1-2 dB after ~6400 stage-C iterations (docs/METHOD.md §17.1).  A stage C of 2000 iterations
     ends long before that, and its surfels need the faster rate to fit at all: on the demo's scene
-    (stages A/B shared per seed, stage C only changed) 5e-4 / 2e-3 / 5e-3 gave 31.97 / 32.18 /
-    32.43 dB (seed 0) and 31.99 / 32.21 / 32.43 dB (seed 1), LPIPS-VGG 0.0155 / 0.0140 / 0.0127
-    and 0.0151 / 0.0144 / 0.0134.  Lengths between 2000 and 8000 are not measured."""
+    (stages A/B shared per seed, stage C only changed), over training seeds 0-2, 5e-4 / 2e-3 / 5e-3
+    gave 32.02 / 32.23 / 32.47 dB mean PSNR (spreads 0.12 / 0.13 / 0.14) and LPIPS-VGG 0.0155 /
+    0.0143 / 0.0131 (docs/METHOD.md §17.1).  Lengths between 2000 and 8000 are not measured."""
     import dataclasses
 
     if tcfg.lr_surfel_scale_c is not None:
