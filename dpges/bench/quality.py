@@ -139,14 +139,9 @@ class QualityConfig:
         if len(set(names)) != len(names):
             raise OptionError(f"DATASETS: two datasets share the folder name ({', '.join(names)}); their tables "
                               "would collide in OUT")
-        if self.resolution != -1:  # refused here, not as one failed row per run
-            from dpges.data.dataset import DatasetError
-            from dpges.data.resolution import check_resolution
+        from dpges.train.config import check_resolution_option
 
-            try:
-                check_resolution(self.resolution)
-            except DatasetError as exc:
-                raise OptionError(str(exc)) from None
+        check_resolution_option(self.resolution)  # refused here, not as one failed row per run
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise OptionError(f"--out {self.out} is a file; choose a folder")
 

@@ -292,14 +292,7 @@ class TrainConfig:
                 parse_background(self.background, "white")
             except DatasetError as exc:
                 raise OptionError(f"--background {self.background}: {exc}") from None
-        if self.resolution != -1:
-            from dpges.data.dataset import DatasetError
-            from dpges.data.resolution import check_resolution
-
-            try:
-                check_resolution(self.resolution)
-            except DatasetError as exc:
-                raise OptionError(str(exc)) from None
+        check_resolution_option(self.resolution)
         if self.mode == "3dgs" and self.init_b == "splats":
             raise OptionError("--init-b splats: mode 3dgs has no stage A to take splats from; it starts from the "
                               "dataset's points (leave --init-b out)")
@@ -316,6 +309,19 @@ class TrainConfig:
             raise OptionError(f"--iters-a 0: mode {self.mode} needs stage A (its surfels); give it at least 1 iteration")
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise OptionError(f"OUT {self.out} is a file, not a folder; choose a folder for the run")
+
+
+def check_resolution_option(resolution: int) -> None:
+    """``--resolution``: an OptionError unless a reader takes it (-1, 1, 2, 4, 8 or a width >= 16)."""
+    if resolution == -1:
+        return
+    from dpges.data.dataset import DatasetError
+    from dpges.data.resolution import check_resolution
+
+    try:
+        check_resolution(resolution)
+    except DatasetError as exc:
+        raise OptionError(str(exc)) from None
 
 
 def _show(v) -> str:
