@@ -222,7 +222,7 @@ def test_first_layer_filters_are_trained_not_random(real_weights):
         real = _roughness(model.net.slice1[0].weight)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rand = _roughness(lpips.LPIPS(net=net, pnet_rand=True, verbose=False).net.slice1[0].weight)
+            rand = _roughness(lpips.LPIPS(net=net, pretrained=False, pnet_rand=True, verbose=False).net.slice1[0].weight)
         assert real < limit < rand, (net, real, rand)
 
 

@@ -19,9 +19,10 @@ checks every shape and the parameter counts, checks that the LPIPS heads in the 
 are identical to the ``lpips`` wheel's (which also proves the layer mapping), and saves
 ``alex.pth`` / ``vgg.pth`` plus ``manifest.json`` atomically in the cache folder.
 
-:func:`load_lpips` builds ``lpips.LPIPS(net, pretrained=True, pnet_rand=True)`` (heads
-from the wheel, randomly initialised backbone, so torchvision downloads nothing) and
-loads the converted backbone into it, or raises :class:`WeightsUnavailable` saying why.
+:func:`load_lpips` builds ``lpips.LPIPS(net, pretrained=False, pnet_rand=True)`` (randomly
+initialised, so torchvision downloads nothing), copies in the wheel's v0.1 heads (read here:
+they are in torch's legacy format, which ``lpips`` itself can no longer load on torch >= 2.16)
+and the converted backbone, or raises :class:`WeightsUnavailable` saying why.
 
 Cache folder: ``$DPGES_CACHE/lpips`` if ``DPGES_CACHE`` is set, else ``~/.cache/dpges/lpips``.
 """
@@ -272,7 +273,13 @@ def _wheel_heads(net: str) -> list[np.ndarray] | None:
     path = Path(lpips.__file__).parent / "weights" / "v0.1" / f"{net}.pth"
     if not path.is_file():
         return None
-    sd = torch.load(path, map_location="cpu", weights_only=True)
+    # The wheel's .pth files predate torch's zip format, which torch >= 2.16 refuses to
+    # read with weights_only=True. They are part of an installed package whose Python
+    # code we import anyway, so unpickling them trusts nothing new.
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        sd = torch.load(path, map_location="cpu", weights_only=False)
     return [sd[f"lin{i}.model.1.weight"].numpy() for i in range(5)]
 
 
@@ -478,6 +485,8 @@ def load_lpips(net: str, cache_dir: Path | str | None = None):
     Nothing is downloaded: ``pnet_rand=True`` stops torchvision from fetching weights,
     and the linear heads come from the ``lpips`` wheel.
     """
+    import torch
+
     backbone = load_backbone(net, cache_dir)
     try:
         import lpips
@@ -486,7 +495,18 @@ def load_lpips(net: str, cache_dir: Path | str | None = None):
     with warnings.catch_warnings():
         # lpips passes torchvision's deprecated `pretrained=` argument; harmless here.
         warnings.filterwarnings("ignore", category=UserWarning, module=r"torchvision\..*")
-        model = lpips.LPIPS(net=net, pretrained=True, pnet_rand=True, verbose=False)
+        # pretrained=False: lpips would torch.load its legacy-format heads itself, which
+        # torch >= 2.16 refuses under its weights_only default; _wheel_heads reads them.
+        model = lpips.LPIPS(net=net, pretrained=False, pnet_rand=True, verbose=False)
+    heads = _wheel_heads(net)
+    if heads is None or len(heads) != len(model.lins):
+        raise WeightsUnavailable(f"the lpips wheel's v0.1 {net}.pth heads are missing; pip install --force-reinstall lpips")
+    with torch.no_grad():
+        for lin, h in zip(model.lins, heads):
+            conv = lin.model[-1]
+            if tuple(conv.weight.shape) != h.shape:
+                raise WeightsUnavailable(f"lpips {net} head of shape {h.shape} does not fit {tuple(conv.weight.shape)}")
+            conv.weight.copy_(torch.from_numpy(h))
     # lpips splits features into slices but keeps the features index as module name:
     # "slice2.3.weight" is features[3].weight.
     target = model.net.state_dict()
