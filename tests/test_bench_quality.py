@@ -68,12 +68,14 @@ def test_reader_options_reach_every_run(tmp_path, capsys):
     train at --resolution 4), and a resolution no reader takes is refused before anything trains."""
     from dpges.bench.quality import QualityConfig, train_config
 
-    cfg = QualityConfig(datasets=(tmp_path,), resolution=4, images="images_2", test_every=5)
+    cfg = QualityConfig(datasets=(tmp_path,), resolution=4, images="images_2", test_every=5,
+                        undistort_dir=tmp_path / "und")
     for variant in ("full", "ges", "3dgs"):
         t = train_config(cfg, tmp_path, variant, 1, tmp_path / "run", None)
         assert (t.resolution, t.images, t.test_every, t.seed) == (4, "images_2", 5, 1)
+        assert t.undistort_dir == tmp_path / "und" / tmp_path.name  # one copy per dataset
     default = train_config(QualityConfig(datasets=(tmp_path,)), tmp_path, "full", 0, tmp_path / "run", None)
-    assert (default.resolution, default.images, default.test_every) == (-1, None, 8)
+    assert (default.resolution, default.images, default.test_every, default.undistort_dir) == (-1, None, 8, None)
     assert main(["bench", "quality", str(tmp_path), "--resolution", "3", "--out", str(tmp_path / "q")]) == 2
     assert "--resolution 3" in capsys.readouterr().err
     assert not (tmp_path / "q").exists()

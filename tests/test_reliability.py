@@ -390,7 +390,8 @@ def test_resume_applies_runtime_options_and_cleans_temp_files(world):
         p.write_bytes(b"half-written")
     cfg_before = (out / "config.json").read_bytes()
     r = dpges("train", world["scene"], out, "--resume", "--threads", "2", "--log-every", "7",
-              "--checkpoint-every", "30", "--iters-a", "400")  # --iters-a 400 = the run's own value
+              "--checkpoint-every", "30", "--iters-a", "400",  # --iters-a 400 = the run's own value
+              "--undistort-dir", world["tmp"] / "moved_cache")  # only a place: may change
     assert r.code == 0, r.err
     assert (out / "model.ply").exists() and not any(p.exists() for p in stale)
     assert (out / "config.json").read_bytes() == cfg_before

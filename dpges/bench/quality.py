@@ -112,6 +112,10 @@ class QualityConfig:
     target width; -1: full size, capped at 1.6k width).  The real-capture tables use 4."""
     test_every: int = field(default=8, metadata={"min": 0})
     """Every N-th image is a test view (llffhold) on COLMAP/LLFF/Nerfstudio scenes."""
+    undistort_dir: Optional[Path] = None
+    """Parent folder of the undistorted copies of distorted scenes: dataset D's goes to
+    UNDISTORT_DIR/D (default: inside each scene, SCENE/undistorted, as dpges train; name one
+    when the datasets are read-only)."""
     out: Path = Path("dpges-bench/quality")
     """Output folder: runs under OUT/<dataset>/<variant>/seed<k>, tables in OUT/<dataset>/."""
     max_views: int = field(default=0, metadata={"min": 0})
@@ -159,13 +163,16 @@ def train_config(cfg: QualityConfig, data: Path, variant: str, seed: int, out: P
             overrides[k] = getattr(cfg, k)
     return TrainConfig(data=Path(data), out=out, preset=cfg.preset, seed=seed, threads=cfg.threads,
                        reuse_stages=reuse, images=cfg.images, resolution=cfg.resolution,
-                       test_every=cfg.test_every, **overrides)
+                       test_every=cfg.test_every,
+                       undistort_dir=None if cfg.undistort_dir is None else Path(cfg.undistort_dir) / dataset_name(data),
+                       **overrides)
 
 
 def _same_config(saved: dict, wanted: dict) -> list[str]:
-    from dpges.train.pipeline import RUNTIME_FIELDS
+    from dpges.train.pipeline import PLACE_FIELDS, RUNTIME_FIELDS
 
-    return sorted(k for k in wanted if k not in RUNTIME_FIELDS and k in saved and saved[k] != wanted[k])
+    skip = RUNTIME_FIELDS | PLACE_FIELDS
+    return sorted(k for k in wanted if k not in skip and k in saved and saved[k] != wanted[k])
 
 
 def _fps_1080p(run: Path, views: int) -> dict:

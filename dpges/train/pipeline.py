@@ -40,6 +40,9 @@ from .densify import TrainingError
 #: ``data`` may name a moved copy of the same dataset, checked by its fingerprint)
 RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out",
                   "print_config", "reuse_stages"}
+#: options that only say where something is cached: they may differ on resume (the dataset
+#: fingerprint still checks what is read from there); when not given, the run's value is kept
+PLACE_FIELDS = {"undistort_dir"}
 
 
 def pick_device(name: str) -> torch.device:
@@ -84,14 +87,15 @@ def _load_config(cfg: TrainConfig, out: Path) -> TrainConfig:
             return _show(typed[k]) + (f" (= {given[k]} in mode {saved['mode']})" if typed[k] != given[k] else "")
 
         diffs = [f"{option_name(k)} {shown(k)} (the run has {_show(saved.get(k))})"
-                 for k in sorted(given_options(cfg) - RUNTIME_FIELDS) if k in saved and given[k] != saved[k]]
+                 for k in sorted(given_options(cfg) - RUNTIME_FIELDS - PLACE_FIELDS)
+                 if k in saved and given[k] != saved[k]]
         if diffs:
             raise TrainingError(
                 f"--resume: {out} was started with other options: {'; '.join(diffs)}. Resume without them "
-                f"(runtime options may change: {', '.join(option_name(k) for k in sorted(RUNTIME_FIELDS - {'data', 'out', 'resume'}))}), "
+                f"(runtime options may change: {', '.join(option_name(k) for k in sorted((RUNTIME_FIELDS | PLACE_FIELDS) - {'data', 'out', 'resume'}))}), "
                 "or start a new run in another folder with the new options")
         values = {k: saved.get(k, getattr(cfg, k)) for k in names}
-        for k in RUNTIME_FIELDS:
+        for k in RUNTIME_FIELDS | (PLACE_FIELDS & given_options(cfg)):
             values[k] = getattr(cfg, k)
         values["data"] = Path(cfg.data)
         try:
