@@ -5,6 +5,14 @@ from __future__ import annotations
 import pytest
 
 
+def pytest_sessionstart(session):
+    """On a fresh machine the five C++ kernels compile side by side in the background while
+    the first tests run, instead of one after another at first use."""
+    from dpges.kernels._build import prebuild
+
+    prebuild()
+
+
 @pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory):
     """A 48x48 built-in synthetic scene (8 train, 2 test views)."""

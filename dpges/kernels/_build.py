@@ -4,7 +4,8 @@ Every op in :mod:`dpges.kernels` has a pure-PyTorch reference and a compiled C++
 kernel.  The compiled kernels are built on first use with ``torch.utils.cpp_extension.load``
 (JIT, ninja) and cached by torch under ``$TORCH_EXTENSIONS_DIR`` (default
 ``~/.cache/torch_extensions``), so only the first call in a fresh environment pays the
-~30-60 s compile.  If compilation is impossible (no compiler, no ninja), ``backend="auto"``
+~30-60 s compile per kernel.  ``prebuild`` compiles the missing ones side by side (one thread
+per core; ``dpges train`` and ``dpges demo`` start it before loading data).  If compilation is impossible (no compiler, no ninja), ``backend="auto"``
 falls back to the reference with one warning; ``backend="cpp"`` raises.
 
 Backend selection (``resolve_backend``):
@@ -42,9 +43,19 @@ if os.environ.get("DPGES_NO_NATIVE", "0") != "1":
     CXX_FLAGS.append("-march=native")
 LD_FLAGS = ["-fopenmp"]
 
-_lock = threading.Lock()
+_lock = threading.Lock()  # guards the dicts below; each extension builds under its own lock
+_name_locks: dict[str, threading.Lock] = {}
 _loaded: dict[str, object] = {}
 _failed: dict[str, str] = {}
+
+#: every compiled extension, (name, sources); the op modules name theirs from here
+EXTENSIONS: dict[str, list[str]] = {
+    "dpges_projection": ["projection.cpp"],
+    "dpges_colour": ["colour.cpp"],
+    "dpges_raster2dgs": ["raster2dgs.cpp"],
+    "dpges_raster3dgs": ["raster3dgs.cpp"],
+    "dpges_peel_splat": ["peel_splat.cpp"],
+}
 
 
 class KernelBuildError(RuntimeError):
@@ -63,6 +74,8 @@ def load_extension(name: str, sources: list[str]):
         KernelBuildError: with the compiler's message if the build fails.
     """
     with _lock:
+        lock = _name_locks.setdefault(name, threading.Lock())
+    with lock:  # other extensions may build at the same time (see prebuild)
         if name in _loaded:
             return _loaded[name]
         if name in _failed:
@@ -70,12 +83,10 @@ def load_extension(name: str, sources: list[str]):
         from torch.utils import cpp_extension
 
         paths = [str(CSRC / s) for s in sources]
-        build_dir = None
-        if os.environ.get("DPGES_BUILD_DIR"):
-            build_dir = Path(os.environ["DPGES_BUILD_DIR"]) / name
+        build_dir = _build_dir(name)
+        if build_dir is not None:
             build_dir.mkdir(parents=True, exist_ok=True)
-        marker = Path(cpp_extension._get_build_directory(name, verbose=False)) if build_dir is None else build_dir
-        if not (marker / f"{name}.so").exists():
+        if not _is_built(name):
             print(
                 f"dpges: compiling the C++ kernel '{name}' (first use only, ~30-60 s)...",
                 file=sys.stderr,
@@ -97,6 +108,64 @@ def load_extension(name: str, sources: list[str]):
             raise KernelBuildError(msg) from exc
         _loaded[name] = mod
         return mod
+
+
+def _build_dir(name: str) -> Path | None:
+    """``$DPGES_BUILD_DIR/<name>``, or None for torch's own extension cache."""
+    if os.environ.get("DPGES_BUILD_DIR"):
+        return Path(os.environ["DPGES_BUILD_DIR"]) / name
+    return None
+
+
+def _is_built(name: str) -> bool:
+    """Whether a built library of ``name`` exists (it may still be rebuilt if sources changed)."""
+    if name in _loaded:
+        return True
+    folder = _build_dir(name)
+    if folder is None:
+        from torch.utils import cpp_extension
+
+        folder = Path(cpp_extension._get_build_directory(name, verbose=False))
+    return (folder / f"{name}.so").exists()
+
+
+def prebuild(names: list[str] | None = None, *, wait: bool = False) -> list[threading.Thread]:
+    """Compile the missing extensions among ``names`` (default: all) concurrently.
+
+    Each extension is one translation unit, so building them one after another on first use
+    leaves all cores but one idle for minutes; here each gets a thread (ninja runs the compiler
+    as a subprocess, so the threads overlap), at most one per core.  With ``wait=False`` the
+    builds run in the background while the caller goes on (loading data, synthesising a scene);
+    the first use of an extension then waits for its build.  A failed build is recorded and
+    reported at first use, exactly as without prebuilding.  Returns the started threads.
+    """
+    if os.environ.get("DPGES_BACKEND") == "torch":
+        return []
+    todo = [n for n in (names if names is not None else list(EXTENSIONS)) if not _is_built(n) and n not in _failed]
+    if len(todo) < 2:
+        return []  # nothing to overlap: the first use builds it as before
+    workers = max(1, min(len(todo), os.cpu_count() or 1))
+    queue = list(todo)
+    qlock = threading.Lock()
+
+    def worker():
+        while True:
+            with qlock:
+                if not queue:
+                    return
+                name = queue.pop(0)
+            try:
+                load_extension(name, EXTENSIONS[name])
+            except KernelBuildError:
+                pass  # recorded in _failed; the op that needs it reports it
+
+    threads = [threading.Thread(target=worker, name=f"dpges-build-{i}", daemon=True) for i in range(workers)]
+    for t in threads:
+        t.start()
+    if wait:
+        for t in threads:
+            t.join()
+    return threads
 
 
 _warned: set[str] = set()

@@ -14,9 +14,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._build import EXTENSIONS
+
 __all__ = ["colour_cpp", "EXT"]
 
-EXT = ("dpges_colour", ["colour.cpp"])
+EXT = ("dpges_colour", EXTENSIONS["dpges_colour"])
 
 
 class _ColourFn(torch.autograd.Function):

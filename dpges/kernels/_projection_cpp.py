@@ -23,9 +23,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._build import EXTENSIONS
+
 __all__ = ["EXT", "project_surfels_cpp", "project_gaussians_cpp"]
 
-EXT = ("dpges_projection", ["projection.cpp"])
+EXT = ("dpges_projection", EXTENSIONS["dpges_projection"])
 
 
 def _g(t: Tensor | None, like: Tensor) -> Tensor:

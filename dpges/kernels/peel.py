@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._build import resolve_backend
+from ._build import EXTENSIONS, resolve_backend
 from .constants import MIN_ALPHA, NEAR, NUM_LAYERS, RIM_WEIGHT
 from .validate import (
     KernelInputError,
@@ -47,7 +47,7 @@ __all__ = ["PeelOutput", "surfel_peel", "surfel_peel_reference", "ray_splat", "b
 MIN_G = MIN_ALPHA
 
 #: Compiled extension shared by the peel and the splat.
-EXT = ("dpges_peel_splat", ["peel_splat.cpp"])
+EXT = ("dpges_peel_splat", EXTENSIONS["dpges_peel_splat"])
 
 
 @dataclass

@@ -62,7 +62,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._build import resolve_backend
+from ._build import EXTENSIONS, resolve_backend
 from .validate import KernelInputError, check_count, check_image_size, check_positive, check_same, check_tensor
 
 __all__ = [
@@ -87,7 +87,7 @@ FAR = 100.0
 CUTOFF = 3.0
 """2DGS box cutoff (local radius of the disc box, and of the low-pass filter box)."""
 
-_EXT = ("dpges_raster2dgs", ["raster2dgs.cpp"])
+_EXT = ("dpges_raster2dgs", EXTENSIONS["dpges_raster2dgs"])
 
 
 @dataclass

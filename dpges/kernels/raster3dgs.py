@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._build import resolve_backend
+from ._build import EXTENSIONS, resolve_backend
 from .validate import KernelInputError, check_count, check_image_size, check_same, check_tensor
 
 __all__ = [
@@ -72,7 +72,7 @@ MAX_ALPHA = 0.99
 MIN_TRANS = 1e-4
 """3DGS early termination: stop before blending when T_next would fall below this."""
 
-_EXT = ("dpges_raster3dgs", ["raster3dgs.cpp"])
+_EXT = ("dpges_raster3dgs", EXTENSIONS["dpges_raster3dgs"])
 
 
 @dataclass

@@ -40,6 +40,9 @@ from .densify import TrainingError
 #: ``data`` may name a moved copy of the same dataset, checked by its fingerprint)
 RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out",
                   "print_config", "reuse_stages"}
+#: the compiled kernels a baseline mode uses (other modes use all of them)
+STAGE_KERNELS = {"3dgs": ["dpges_projection", "dpges_colour", "dpges_raster3dgs"],
+                 "2dgs": ["dpges_projection", "dpges_colour", "dpges_raster2dgs"]}
 #: options that only say where something is cached: they may differ on resume (the dataset
 #: fingerprint still checks what is read from there); when not given, the run's value is kept
 PLACE_FIELDS = {"undistort_dir"}
@@ -242,6 +245,10 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     pre = cfg.resolve()
     _check_settings(pre)
     device = pick_device(pre.device)
+    if device.type == "cpu" and pre.backend != "torch":
+        from dpges.kernels._build import prebuild
+
+        prebuild(STAGE_KERNELS.get(pre.mode))  # compiles side by side while the data loads
     data = load_dataset(cfg.data, num_random_points=pre.init_points, seed=cfg.seed, **reader_options(cfg))
     _check_data_limits(data, cfg)
     rcfg = cfg.resolve(bounded=data.bounded)

@@ -1,0 +1,79 @@
+"""Building the compiled kernels: one table of extensions, side-by-side prebuilds."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from dpges.kernels import _build
+
+
+def _join_running_builds():
+    for t in threading.enumerate():
+        if t.name.startswith("dpges-build-"):
+            t.join()
+
+
+def test_extension_table_is_what_the_ops_load():
+    from dpges.kernels import _colour_cpp, _projection_cpp, peel, raster2dgs, raster3dgs
+
+    used = [_colour_cpp.EXT, _projection_cpp.EXT, peel.EXT, raster2dgs._EXT, raster3dgs._EXT]
+    assert sorted((n, tuple(s)) for n, s in used) == sorted((n, tuple(s)) for n, s in _build.EXTENSIONS.items())
+    assert all((_build.CSRC / s).is_file() for srcs in _build.EXTENSIONS.values() for s in srcs)
+
+
+@pytest.fixture
+def fake_builds(monkeypatch):
+    """cpp_extension.load replaced by a 0.2 s sleep that records how many run at once."""
+    from torch.utils import cpp_extension
+
+    _join_running_builds()  # the session's real prebuild must not meet the fake
+    state = {"active": 0, "peak": 0, "calls": [], "fail": set()}
+    lock = threading.Lock()
+
+    def load(name, **_):
+        with lock:
+            state["active"] += 1
+            state["peak"] = max(state["peak"], state["active"])
+            state["calls"].append(name)
+        time.sleep(0.2)
+        with lock:
+            state["active"] -= 1
+        if name in state["fail"]:
+            raise RuntimeError("c++: error: boom")
+        return f"module {name}"
+
+    names = ["fake_a", "fake_b", "fake_c"]
+    monkeypatch.setattr(cpp_extension, "load", load)
+    monkeypatch.setattr(_build, "EXTENSIONS", {n: ["projection.cpp"] for n in names})
+    monkeypatch.setattr(_build, "_loaded", {})
+    monkeypatch.setattr(_build, "_failed", {})
+    monkeypatch.setattr(_build, "_is_built", lambda n: n in _build._loaded)
+    monkeypatch.setattr(_build.os, "cpu_count", lambda: 2)
+    monkeypatch.delenv("DPGES_BACKEND", raising=False)
+    return state, names
+
+
+def test_prebuild_overlaps_builds_and_first_use_waits_for_it(fake_builds):
+    state, names = fake_builds
+    threads = _build.prebuild(names)
+    assert len(threads) == 2  # one per core, not one per extension
+    # first use while its build may still run: waits, gets the same module, builds nothing again
+    assert _build.load_extension("fake_c", ["projection.cpp"]) == "module fake_c"
+    for t in threads:
+        t.join()
+    assert sorted(state["calls"]) == names  # each built once
+    assert state["peak"] >= 2  # side by side (one after another would peak at 1)
+    assert _build.prebuild(names) == []  # all built: nothing starts
+
+
+def test_a_failed_prebuild_is_reported_at_first_use(fake_builds):
+    state, names = fake_builds
+    state["fail"].add("fake_b")
+    _build.prebuild(names, wait=True)
+    assert _build.load_extension("fake_a", ["projection.cpp"]) == "module fake_a"
+    with pytest.raises(_build.KernelBuildError, match="fake_b.*boom"):
+        _build.load_extension("fake_b", ["projection.cpp"])
+    assert state["calls"].count("fake_b") == 1  # not retried on every use
