@@ -51,22 +51,44 @@ def fake_builds(monkeypatch):
     monkeypatch.setattr(_build, "_loaded", {})
     monkeypatch.setattr(_build, "_failed", {})
     monkeypatch.setattr(_build, "_is_built", lambda n: n in _build._loaded)
-    monkeypatch.setattr(_build.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(_build, "_cores", lambda: 2)
+    for name, value in (("_queue", []), ("_queued", set()), ("_workers", [])):
+        monkeypatch.setattr(_build, name, value)
     monkeypatch.delenv("DPGES_BACKEND", raising=False)
     return state, names
 
 
-def test_prebuild_overlaps_builds_and_first_use_waits_for_it(fake_builds):
+def test_prebuild_runs_one_build_per_core_side_by_side(fake_builds, capfd):
     state, names = fake_builds
     threads = _build.prebuild(names)
     assert len(threads) == 2  # one per core, not one per extension
-    # first use while its build may still run: waits, gets the same module, builds nothing again
-    assert _build.load_extension("fake_c", ["projection.cpp"]) == "module fake_c"
+    assert _build.prebuild(names) == []  # queued already: a second call starts nothing more
     for t in threads:
         t.join()
     assert sorted(state["calls"]) == names  # each built once
-    assert state["peak"] >= 2  # side by side (one after another would peak at 1)
-    assert _build.prebuild(names) == []  # all built: nothing starts
+    assert state["peak"] == 2  # two at a time (one after another would peak at 1, unbounded at 3)
+    assert capfd.readouterr().err.count("\n") == 1  # one line, not one per kernel
+    assert _build.load_extension("fake_c", ["projection.cpp"]) == "module fake_c"
+    assert len(state["calls"]) == 3  # first use after the prebuild compiles nothing
+
+
+def test_first_use_during_a_prebuild_waits_instead_of_building_twice(fake_builds):
+    state, names = fake_builds
+    threads = _build.prebuild(names)
+    assert _build.load_extension("fake_a", ["projection.cpp"]) == "module fake_a"
+    for t in threads:
+        t.join()
+    assert sorted(state["calls"]) == names
+
+
+def test_exit_lets_running_builds_finish_and_starts_no_more(fake_builds, monkeypatch):
+    state, names = fake_builds
+    monkeypatch.setattr(_build, "_cores", lambda: 1)
+    monkeypatch.setattr(_build, "_stop", threading.Event())
+    _build.prebuild(names)
+    time.sleep(0.05)  # the one worker is inside its first build
+    _build._finish_builds()  # what atexit runs
+    assert state["calls"] == ["fake_a"] and "fake_a" in _build._loaded  # finished, the rest not started
 
 
 def test_a_failed_prebuild_is_reported_at_first_use(fake_builds):

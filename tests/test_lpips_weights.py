@@ -265,3 +265,15 @@ def test_fetch_is_idempotent_and_cli_reports(real_weights, capsys):
     out = capsys.readouterr().out
     assert rc == 0 and "already" in out and str(paths["vgg"]) in out
     assert {n: p.stat().st_mtime_ns for n, p in paths.items()} == before
+
+
+def test_loaded_model_carries_the_wheels_heads_not_random_ones(real_weights):
+    """load_lpips builds lpips.LPIPS(pretrained=False) and copies the v0.1 heads in itself."""
+    cache, _ = real_weights
+    for net in ("alex", "vgg"):
+        model = lw.load_lpips(net, cache_dir=cache)
+        heads = lw._wheel_heads(net)
+        assert heads is not None and len(heads) == len(model.lins) == 5
+        for lin, h in zip(model.lins, heads):
+            assert torch.equal(lin.model[-1].weight, torch.from_numpy(h))
+            assert float(h.min()) >= 0.0  # the v0.1 heads are non-negative; a random init is not

@@ -394,9 +394,29 @@ def test_resume_applies_runtime_options_and_cleans_temp_files(world):
               "--undistort-dir", world["tmp"] / "moved_cache")  # only a place: may change
     assert r.code == 0, r.err
     assert (out / "model.ply").exists() and not any(p.exists() for p in stale)
-    assert (out / "config.json").read_bytes() == cfg_before
+    # the runtime options are not recorded; the new cache place is (eval / render look there)
+    assert json.loads((out / "config.json").read_text()) == {**json.loads(cfg_before),
+                                                              "undistort_dir": str(world["tmp"] / "moved_cache")}
     logged = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     assert any(x.get("iter") == 7 * 30 and x.get("stage") == "A" for x in logged)  # log every 7 applied
+
+
+def test_resume_keeps_the_runs_cache_place_unless_one_is_given(world):
+    """undistort_dir is a place (PLACE_FIELDS): a plain --resume uses the run's, a given one wins."""
+    from dpges.train.config import TrainConfig
+    from dpges.train.pipeline import TrainingError, _load_config
+
+    out = world["tmp"] / "place_run"
+    out.mkdir()
+    saved = {"undistort_dir": str(world["tmp"] / "cache_a"), "preset": "tiny", "seed": 0}
+    (out / "config.json").write_text(json.dumps(saved))
+    plain = _load_config(TrainConfig(data=world["scene"], out=out, resume=True), out)
+    assert str(plain.undistort_dir) == saved["undistort_dir"]
+    given = _load_config(TrainConfig(data=world["scene"], out=out, resume=True,
+                                     undistort_dir=world["tmp"] / "cache_b"), out)
+    assert given.undistort_dir == world["tmp"] / "cache_b"
+    with pytest.raises(TrainingError, match="--seed 3"):  # an option of the result still is refused
+        _load_config(TrainConfig(data=world["scene"], out=out, resume=True, seed=3), out)
 
 
 def test_corrupt_checkpoint_is_named_and_nothing_else_changes(world):

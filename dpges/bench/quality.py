@@ -239,7 +239,9 @@ def run_one(cfg: QualityConfig, data: Path, variant: str, seed: int, root: Path)
         want_views = cfg.max_views
         if metrics is None or metrics.get("quality_max_views") != want_views or (
                 cfg.lpips and metrics.get("lpips_vgg") is None):
-            metrics = evaluate(EvalConfig(run_dir=run, max_views=want_views, lpips=cfg.lpips), progress=cfg.progress)
+            metrics = evaluate(EvalConfig(run_dir=run, max_views=want_views, lpips=cfg.lpips,
+                                          undistort_dir=tcfg.undistort_dir),  # None: the run's
+                               progress=cfg.progress)
             metrics["quality_max_views"] = want_views
             from dpges.atomic import atomic_write_json, json_safe
 

@@ -109,10 +109,7 @@ def run_demo(cfg: DemoConfig) -> int:
     from dpges.train.config import TrainConfig
     from dpges.train.pipeline import train
 
-    from dpges.kernels._build import prebuild
-
     t0 = time.perf_counter()
-    prebuild()  # first run: the kernels compile side by side while the scene is made
     out = Path(cfg.out_dir)
     scene_dir, run_dir = out / "scene", out / "run"
     if not (scene_dir / "transforms_train.json").exists():

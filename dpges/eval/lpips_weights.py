@@ -40,6 +40,7 @@ import tarfile
 import tempfile
 import time
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -276,10 +277,8 @@ def _wheel_heads(net: str) -> list[np.ndarray] | None:
     # The wheel's .pth files predate torch's zip format, which torch >= 2.16 refuses to
     # read with weights_only=True. They are part of an installed package whose Python
     # code we import anyway, so unpickling them trusts nothing new.
-    try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        sd = torch.load(path, map_location="cpu", weights_only=False)
+    legacy = not zipfile.is_zipfile(path)
+    sd = torch.load(path, map_location="cpu", weights_only=not legacy)
     return [sd[f"lin{i}.model.1.weight"].numpy() for i in range(5)]
 
 

@@ -18,6 +18,7 @@ Backend selection (``resolve_backend``):
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 import threading
@@ -62,12 +63,13 @@ class KernelBuildError(RuntimeError):
     """The compiled kernel could not be built or loaded."""
 
 
-def load_extension(name: str, sources: list[str]):
+def load_extension(name: str, sources: list[str], *, announce: bool = True):
     """Build (once) and import the C++ extension ``name`` from files in ``kernels/csrc``.
 
     Args:
         name: extension module name, e.g. ``"dpges_peel"``; one name per source set.
         sources: file names relative to ``kernels/csrc``.
+        announce: print a line when it has to compile (prebuild announces its builds itself).
     Returns:
         the imported extension module.
     Raises:
@@ -86,7 +88,7 @@ def load_extension(name: str, sources: list[str]):
         build_dir = _build_dir(name)
         if build_dir is not None:
             build_dir.mkdir(parents=True, exist_ok=True)
-        if not _is_built(name):
+        if announce and not _is_built(name):
             print(
                 f"dpges: compiling the C++ kernel '{name}' (first use only, ~30-60 s)...",
                 file=sys.stderr,
@@ -129,43 +131,77 @@ def _is_built(name: str) -> bool:
     return (folder / f"{name}.so").exists()
 
 
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+# One queue and worker pool for every prebuild() call of the process, so a second call never
+# runs more compiles than there are cores nor queues a name twice.
+_queue: list[str] = []
+_queued: set[str] = set()
+_workers: list[threading.Thread] = []
+_stop = threading.Event()
+
+
+def _worker() -> None:
+    while not _stop.is_set():
+        with _lock:
+            if not _queue:
+                return
+            name = _queue.pop(0)
+        try:
+            load_extension(name, EXTENSIONS[name], announce=False)
+        except KernelBuildError:
+            pass  # recorded in _failed; the op that needs it reports it
+
+
+@atexit.register
+def _finish_builds() -> None:
+    """At exit: start no further build, but let the ones under way finish.  A build cut off
+    mid-compile leaves its compiler running as an orphan in the build folder, and with torch
+    < 2.16 a lock file there on which every later process would wait forever."""
+    _stop.set()
+    for t in list(_workers):
+        t.join()
+
+
 def prebuild(names: list[str] | None = None, *, wait: bool = False) -> list[threading.Thread]:
-    """Compile the missing extensions among ``names`` (default: all) concurrently.
+    """Compile the missing extensions among ``names`` (default: all) side by side.
 
     Each extension is one translation unit, so building them one after another on first use
-    leaves all cores but one idle for minutes; here each gets a thread (ninja runs the compiler
-    as a subprocess, so the threads overlap), at most one per core.  With ``wait=False`` the
-    builds run in the background while the caller goes on (loading data, synthesising a scene);
-    the first use of an extension then waits for its build.  A failed build is recorded and
-    reported at first use, exactly as without prebuilding.  Returns the started threads.
+    leaves all cores but one idle for minutes; here up to one build per core runs at a time
+    (threads; ninja runs the compiler as a subprocess, so they overlap).  With ``wait=False``
+    the builds run in the background while the caller goes on; the first use of an extension
+    waits for its build, and at exit the builds under way finish (no new one starts).  A
+    failed build is recorded and reported at first use, exactly as without prebuilding.
+    Prints one line naming what it compiles.  Returns the worker threads it started.
     """
     if os.environ.get("DPGES_BACKEND") == "torch":
         return []
-    todo = [n for n in (names if names is not None else list(EXTENSIONS)) if not _is_built(n) and n not in _failed]
+    with _lock:
+        todo = [n for n in (names if names is not None else list(EXTENSIONS))
+                if n not in _queued and n not in _failed and n not in _loaded]
+    todo = [n for n in todo if not _is_built(n)]
     if len(todo) < 2:
         return []  # nothing to overlap: the first use builds it as before
-    workers = max(1, min(len(todo), os.cpu_count() or 1))
-    queue = list(todo)
-    qlock = threading.Lock()
-
-    def worker():
-        while True:
-            with qlock:
-                if not queue:
-                    return
-                name = queue.pop(0)
-            try:
-                load_extension(name, EXTENSIONS[name])
-            except KernelBuildError:
-                pass  # recorded in _failed; the op that needs it reports it
-
-    threads = [threading.Thread(target=worker, name=f"dpges-build-{i}", daemon=True) for i in range(workers)]
-    for t in threads:
+    with _lock:
+        _queue.extend(todo)
+        _queued.update(todo)
+        alive = sum(t.is_alive() for t in _workers)
+        started = [threading.Thread(target=_worker, name=f"dpges-build-{len(_workers) + i}", daemon=True)
+                   for i in range(max(0, min(len(todo), _cores() - alive)))]
+        _workers.extend(started)
+    print(f"dpges: compiling {len(todo)} C++ kernels side by side (first use only, ~1-2 min): {', '.join(todo)}",
+          file=sys.stderr, flush=True)
+    for t in started:
         t.start()
     if wait:
-        for t in threads:
+        for t in list(_workers):
             t.join()
-    return threads
+    return started
 
 
 _warned: set[str] = set()

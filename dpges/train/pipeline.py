@@ -71,7 +71,8 @@ def _load_config(cfg: TrainConfig, out: Path) -> TrainConfig:
 
     On ``--resume`` every option the user gave is compared with the run's config.json: the
     runtime options (``RUNTIME_FIELDS``) are applied, any other difference stops with a message
-    naming each option (a resumed run must be the run it started as)."""
+    naming each option (a resumed run must be the run it started as).  ``PLACE_FIELDS`` (cache
+    locations) may differ too; the run's value is kept unless one is given."""
     path = out / "config.json"
     if cfg.resume:
         if not path.exists():
@@ -245,10 +246,6 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     pre = cfg.resolve()
     _check_settings(pre)
     device = pick_device(pre.device)
-    if device.type == "cpu" and pre.backend != "torch":
-        from dpges.kernels._build import prebuild
-
-        prebuild(STAGE_KERNELS.get(pre.mode))  # compiles side by side while the data loads
     data = load_dataset(cfg.data, num_random_points=pre.init_points, seed=cfg.seed, **reader_options(cfg))
     _check_data_limits(data, cfg)
     rcfg = cfg.resolve(bounded=data.bounded)
@@ -259,12 +256,20 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
         check_writable(folder)  # a read-only or full place fails now, not at the first checkpoint
         remove_stale_temps(folder)
     _check_dataset(out, data, resume=cfg.resume)
+    if device.type == "cpu" and pre.backend != "torch":  # every check passed: the kernels will be used
+        from dpges.kernels._build import prebuild
+
+        prebuild(STAGE_KERNELS.get(pre.mode))  # side by side, while the run sets up
     saved = config_to_dict(rcfg)
     if not (out / "config.json").exists():
         atomic_write_json(out / "config.json", saved)
-    elif _read_json(out / "config.json").get("data") != saved["data"]:
-        # resumed from a moved copy of the same dataset (the fingerprint matched): record where it is now
-        atomic_write_json(out / "config.json", {**_read_json(out / "config.json"), "data": saved["data"]})
+    else:
+        # resumed from a moved copy of the same dataset (the fingerprint matched), or with a cache
+        # elsewhere: record where they are now, so eval / render / the next --resume look there
+        old = _read_json(out / "config.json")
+        moved = {k: saved[k] for k in ("data", *PLACE_FIELDS) if k in saved and old.get(k) != saved[k]}
+        if moved:
+            atomic_write_json(out / "config.json", {**old, **moved})
     stages_path = out / "stages.json"
     stages_info = json.loads(stages_path.read_text()) if stages_path.exists() else {}
     names = _stage_names(rcfg)
