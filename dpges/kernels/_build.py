@@ -4,8 +4,9 @@ Every op in :mod:`dpges.kernels` has a pure-PyTorch reference and a compiled C++
 kernel.  The compiled kernels are built on first use with ``torch.utils.cpp_extension.load``
 (JIT, ninja) and cached by torch under ``$TORCH_EXTENSIONS_DIR`` (default
 ``~/.cache/torch_extensions``), so only the first call in a fresh environment pays the
-~30-60 s compile per kernel.  ``prebuild`` compiles the missing ones side by side (one thread
-per core; ``dpges train`` and ``dpges demo`` start it before loading data).  If compilation is impossible (no compiler, no ninja), ``backend="auto"``
+~30-60 s compile per kernel.  ``prebuild`` compiles the missing ones side by side (at most one
+per core; ``dpges train`` starts it once its checks have passed, the test session at its start).
+If compilation is impossible (no compiler, no ninja), ``backend="auto"``
 falls back to the reference with one warning; ``backend="cpp"`` raises.
 
 Backend selection (``resolve_backend``):
