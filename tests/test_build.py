@@ -43,10 +43,11 @@ def fake_builds(monkeypatch):
             state["active"] -= 1
         if name in state["fail"]:
             raise RuntimeError("c++: error: boom")
-        return f"module {name}"
+        return None
 
     names = ["fake_a", "fake_b", "fake_c"]
     monkeypatch.setattr(cpp_extension, "load", load)
+    monkeypatch.setattr(_build, "_op_namespace", lambda name: f"module {name}")
     monkeypatch.setattr(_build, "EXTENSIONS", {n: ["projection.cpp"] for n in names})
     monkeypatch.setattr(_build, "_loaded", {})
     monkeypatch.setattr(_build, "_failed", {})
@@ -99,3 +100,16 @@ def test_a_failed_prebuild_is_reported_at_first_use(fake_builds):
     with pytest.raises(_build.KernelBuildError, match="fake_b.*boom"):
         _build.load_extension("fake_b", ["projection.cpp"])
     assert state["calls"].count("fake_b") == 1  # not retried on every use
+
+
+def test_extensions_include_only_the_aten_headers():
+    """Every extension registers its ops with TORCH_LIBRARY under its own name (the name
+    load_extension looks up in torch.ops) and includes csrc/dpges_torch.h, never
+    <torch/extension.h> (18 s of header parsing per kernel; docs/ARCHITECTURE.md)."""
+    import re
+
+    for name, sources in _build.EXTENSIONS.items():
+        text = "".join((_build.CSRC / s).read_text() for s in sources)
+        assert "torch/extension.h" not in text and "PYBIND11_MODULE" not in text, name
+        assert '#include "dpges_torch.h"' in text, name
+        assert re.findall(r"TORCH_LIBRARY\((\w+),", text) == [name], name

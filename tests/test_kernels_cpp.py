@@ -15,7 +15,7 @@ scenes (empty, all invalid, one primitive covering the image).
   and given zero upstream gradient, so that they cannot influence the gradient comparison.
   Elsewhere the tolerance is ``F32_RTOL`` relative to the largest magnitude of each tensor.
 
-The first test compiles the extension (~30-60 s, once per environment; cached afterwards).
+The first test compiles the extension (~10 s, once per environment; cached afterwards).
 """
 
 from __future__ import annotations

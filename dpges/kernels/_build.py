@@ -4,7 +4,8 @@ Every op in :mod:`dpges.kernels` has a pure-PyTorch reference and a compiled C++
 kernel.  The compiled kernels are built on first use with ``torch.utils.cpp_extension.load``
 (JIT, ninja) and cached by torch under ``$TORCH_EXTENSIONS_DIR`` (default
 ``~/.cache/torch_extensions``), so only the first call in a fresh environment pays the
-~30-60 s compile per kernel.  ``prebuild`` compiles the missing ones side by side (at most one
+~5-10 s compile per kernel (they include only the ATen headers they need; docs/ARCHITECTURE.md,
+"Kernel builds").  ``prebuild`` compiles the missing ones side by side (at most one
 per core; ``dpges train`` starts it once its checks have passed, the test session at its start).
 If compilation is impossible (no compiler, no ninja), ``backend="auto"``
 falls back to the reference with one warning; ``backend="cpp"`` raises.
@@ -72,7 +73,7 @@ def load_extension(name: str, sources: list[str], *, announce: bool = True):
         sources: file names relative to ``kernels/csrc``.
         announce: print a line when it has to compile (prebuild announces its builds itself).
     Returns:
-        the imported extension module.
+        the extension's ops, ``torch.ops.<name>`` (``ext.forward(...)`` calls the op ``forward``).
     Raises:
         KernelBuildError: with the compiler's message if the build fails.
     """
@@ -91,12 +92,14 @@ def load_extension(name: str, sources: list[str], *, announce: bool = True):
             build_dir.mkdir(parents=True, exist_ok=True)
         if announce and not _is_built(name):
             print(
-                f"dpges: compiling the C++ kernel '{name}' (first use only, ~30-60 s)...",
+                f"dpges: compiling the C++ kernel '{name}' (first use only, ~10 s)...",
                 file=sys.stderr,
                 flush=True,
             )
         try:
-            mod = cpp_extension.load(
+            # A plain shared library that registers its ops with TORCH_LIBRARY(name, ...) when
+            # loaded (csrc/dpges_torch.h says why not a pybind11 module: compile time).
+            cpp_extension.load(
                 name=name,
                 sources=paths,
                 extra_cflags=CXX_FLAGS,
@@ -104,13 +107,20 @@ def load_extension(name: str, sources: list[str], *, announce: bool = True):
                 extra_include_paths=[str(CSRC)],
                 build_directory=str(build_dir) if build_dir else None,
                 verbose=os.environ.get("DPGES_VERBOSE_BUILD", "0") == "1",
+                is_python_module=False,
             )
+            mod = _op_namespace(name)
         except Exception as exc:  # compiler missing, ninja missing, compile error
             msg = f"building C++ kernel '{name}' failed: {exc}"
             _failed[name] = msg
             raise KernelBuildError(msg) from exc
         _loaded[name] = mod
         return mod
+
+
+def _op_namespace(name: str):
+    """``torch.ops.<name>``: the loaded extension's ops, called like a module's functions."""
+    return getattr(torch.ops, name)
 
 
 def _build_dir(name: str) -> Path | None:
@@ -195,7 +205,7 @@ def prebuild(names: list[str] | None = None, *, wait: bool = False) -> list[thre
         started = [threading.Thread(target=_worker, name=f"dpges-build-{len(_workers) + i}", daemon=True)
                    for i in range(max(0, min(len(todo), _cores() - alive)))]
         _workers.extend(started)
-    print(f"dpges: compiling {len(todo)} C++ kernels side by side (first use only, ~1-2 min): {', '.join(todo)}",
+    print(f"dpges: compiling {len(todo)} C++ kernels side by side (first use only, ~20-40 s): {', '.join(todo)}",
           file=sys.stderr, flush=True)
     for t in started:
         t.start()

@@ -1,7 +1,7 @@
 // CPU (OpenMP) launcher of the per-primitive colour maths in colour_math.h: SH colour and
 // spherical-beta colour, forward and backward.  One primitive per loop iteration, so results are
 // independent of the thread count.  Python side: dpges/kernels/_colour_cpp.py.
-#include <torch/extension.h>
+#include "dpges_torch.h"
 
 #include <vector>
 
@@ -192,10 +192,11 @@ std::vector<Tensor> colour_backward(Tensor sh, Tensor sb, Tensor dirs, int64_t d
 
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-    m.doc() = "DP-GES per-primitive colour (SH / spherical beta), forward and backward (CPU/OpenMP)";
-    m.def("colour_forward", &colour_forward,
-          "colour_forward(sh, sb, dirs, degree, clamp) -> (N,3); sb empty = SH colour, else SB colour");
-    m.def("colour_backward", &colour_backward,
-          "colour_backward(sh, sb, dirs, degree, clamp, g_out) -> [d_sh, d_sb, d_dirs]");
+// DP-GES per-primitive colour (SH / spherical beta), forward and backward (CPU/OpenMP).
+// Called as torch.ops.dpges_colour.<op>(...) (positional arguments; schemas inferred from the C++ types).
+TORCH_LIBRARY(dpges_colour, m) {
+    // colour_forward(sh, sb, dirs, degree, clamp) -> (N,3); sb empty = SH colour, else SB colour
+    m.def("colour_forward", &colour_forward);
+    // colour_backward(sh, sb, dirs, degree, clamp, g_out) -> [d_sh, d_sb, d_dirs]
+    m.def("colour_backward", &colour_backward);
 }

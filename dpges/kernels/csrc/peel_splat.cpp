@@ -21,8 +21,7 @@
 //    primitive sums its entries in tile order.  Results do not depend on the thread count.
 //  * Supports are the exact formulas of the contract, evaluated per pixel; the tiles only
 //    prune.  Inputs are validated in Python before the call.
-#include <torch/extension.h>
-#include <ATen/Parallel.h>
+#include "dpges_torch.h"
 #include <omp.h>
 
 #include <algorithm>
@@ -884,25 +883,26 @@ std::vector<Tensor> splat_backward(Tensor means2d, Tensor conics, Tensor opac, T
 
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-    m.doc() = "DP-GES surfel peel and sort-free Gaussian splat (CPU/OpenMP), forward and backward";
-    m.def("peel_forward", &peel_forward,
-          "peel_forward(transmats, colours, eps, means2d, radii, valid, normals, background, W, H, K, w, near, maps)"
-          " -> [color, trans, alphas, ids, depths, depths_adj, d_cull, n_layers, depth, normal, layer_ent, tile_ptr,"
-          " tile_ent, ent_prim, prim_ptr]");
-    m.def("peel_backward", &peel_backward,
-          "peel_backward(transmats, colours, normals, background, ids, layer_ent, n_layers, tile_ptr, tile_ent, ent_prim,"
-          " prim_ptr, W, H, K, w, near, gC, gT, gA, gD, gN) -> [d_transmats, d_colours, d_normals, d_background]"
-          " (empty gradient tensors mean zero)");
-    m.def("splat_forward", &splat_forward,
-          "splat_forward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, score)"
-          " -> [color, weight, score, tile_ptr, tile_ent, ent_prim, prim_ptr]");
-    m.def("splat_backward", &splat_backward,
-          "splat_backward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, tile_ptr,"
-          " tile_ent, ent_prim, prim_ptr, gC, gW, trans_grad) -> [d_means2d, d_conics, d_opacities, d_colours,"
-          " d_trans]");
-    m.def("tile_size", [] { return TS; });
-    m.def("exp_fast", [](Tensor x) {
+// DP-GES surfel peel and sort-free Gaussian splat (CPU/OpenMP), forward and backward.
+// Called as torch.ops.dpges_peel_splat.<op>(...) (positional arguments; schemas inferred from the C++ types).
+TORCH_LIBRARY(dpges_peel_splat, m) {
+    // peel_forward(transmats, colours, eps, means2d, radii, valid, normals, background, W, H, K, w, near, maps)
+    //   -> [color, trans, alphas, ids, depths, depths_adj, d_cull, n_layers, depth, normal, layer_ent, tile_ptr,
+    //       tile_ent, ent_prim, prim_ptr]
+    m.def("peel_forward", &peel_forward);
+    // peel_backward(transmats, colours, normals, background, ids, layer_ent, n_layers, tile_ptr, tile_ent, ent_prim,
+    //               prim_ptr, W, H, K, w, near, gC, gT, gA, gD, gN) -> [d_transmats, d_colours, d_normals,
+    //               d_background] (empty gradient tensors mean zero)
+    m.def("peel_backward", &peel_backward);
+    // splat_forward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, score)
+    //   -> [color, weight, score, tile_ptr, tile_ent, ent_prim, prim_ptr]
+    m.def("splat_forward", &splat_forward);
+    // splat_backward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, tile_ptr,
+    //                tile_ent, ent_prim, prim_ptr, gC, gW, trans_grad) -> [d_means2d, d_conics, d_opacities,
+    //                d_colours, d_trans]
+    m.def("splat_backward", &splat_backward);
+    m.def("tile_size", []() -> int64_t { return TS; });
+    m.def("exp_fast", [](const Tensor& x) -> Tensor {
         // The kernels' inline exp, exposed for the accuracy test.
         Tensor xc = x.contiguous();
         Tensor y = torch::empty_like(xc);

@@ -2,7 +2,7 @@
 // ray-splat transforms and Gaussian EWA projection, forward and backward.  One primitive per loop
 // iteration and no reductions, so results are independent of the thread count.  Python side:
 // dpges/kernels/_projection_cpp.py (inputs are validated there / in projection.py).
-#include <torch/extension.h>
+#include "dpges_torch.h"
 
 #include <vector>
 
@@ -235,19 +235,20 @@ std::vector<Tensor> gaussians_backward(Tensor means, Tensor quats, Tensor scales
 
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-    m.doc() = "DP-GES projection of surfels and Gaussians, forward and backward (CPU/OpenMP)";
-    m.def("surfels_forward", &surfels_forward,
-          "surfels_forward(means, quats, scales, viewmat, K, width, height, near, qd2) -> "
-          "[transmats, depths, means2d, radii, normals, valid, flip]");
-    m.def("surfels_backward", &surfels_backward,
-          "surfels_backward(means, quats, scales, viewmat, K, valid, flip, g_transmats, g_depths, g_means2d, "
-          "g_normals) -> [d_means, d_quats, d_scales]; empty grads mean zero");
-    m.def("gaussians_forward", &gaussians_forward,
-          "gaussians_forward(means, quats, scales, opacities, viewmat, K, width, height, near, cutoff, has_mip, mip, "
-          "lim_x, lim_y) -> [means2d, conics, opacities, depths, radii, valid]");
-    m.def("gaussians_backward", &gaussians_backward,
-          "gaussians_backward(means, quats, scales, opacities, viewmat, K, valid, width, height, near, cutoff, "
-          "has_mip, mip, lim_x, lim_y, g_means2d, g_conics, g_opacities, g_depths) -> "
-          "[d_means, d_quats, d_scales, d_opacities]; empty grads mean zero");
+// DP-GES projection of surfels and Gaussians, forward and backward (CPU/OpenMP).
+// Called as torch.ops.dpges_projection.<op>(...) (positional arguments; schemas inferred from the C++ types).
+TORCH_LIBRARY(dpges_projection, m) {
+    // surfels_forward(means, quats, scales, viewmat, K, width, height, near, qd2)
+    //   -> [transmats, depths, means2d, radii, normals, valid, flip]
+    m.def("surfels_forward", &surfels_forward);
+    // surfels_backward(means, quats, scales, viewmat, K, valid, flip, g_transmats, g_depths, g_means2d, g_normals)
+    //   -> [d_means, d_quats, d_scales]; empty grads mean zero
+    m.def("surfels_backward", &surfels_backward);
+    // gaussians_forward(means, quats, scales, opacities, viewmat, K, width, height, near, cutoff, has_mip, mip,
+    //                   lim_x, lim_y) -> [means2d, conics, opacities, depths, radii, valid]
+    m.def("gaussians_forward", &gaussians_forward);
+    // gaussians_backward(means, quats, scales, opacities, viewmat, K, valid, width, height, near, cutoff, has_mip,
+    //                    mip, lim_x, lim_y, g_means2d, g_conics, g_opacities, g_depths)
+    //   -> [d_means, d_quats, d_scales, d_opacities]; empty grads mean zero
+    m.def("gaussians_backward", &gaussians_backward);
 }

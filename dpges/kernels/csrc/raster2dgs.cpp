@@ -9,7 +9,7 @@
 // by it (no races on per-pixel outputs).  Per-primitive results (gradients, statistics) are
 // written per (tile, primitive) pair and reduced per primitive in a fixed order, so the output
 // is deterministic whatever the thread count.
-#include <torch/extension.h>
+#include "dpges_torch.h"
 
 #include <algorithm>
 #if defined(__SSE__)
@@ -597,9 +597,10 @@ std::vector<torch::Tensor> backward(torch::Tensor transmats, torch::Tensor colou
 
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "dpges sorted 2DGS rasterizer (CPU, OpenMP)";
-  m.def("bin", &bin, "integer pixel boxes and per-tile sorted primitive lists");
-  m.def("forward", &forward, "2DGS forward");
-  m.def("backward", &backward, "2DGS backward");
+// dpges sorted 2DGS rasterizer (CPU, OpenMP).
+// Called as torch.ops.dpges_raster2dgs.<op>(...) (positional arguments; schemas inferred from the C++ types).
+TORCH_LIBRARY(dpges_raster2dgs, m) {
+  m.def("bin", &bin);            // integer pixel boxes and per-tile sorted primitive lists
+  m.def("forward", &forward);    // 2DGS forward
+  m.def("backward", &backward);  // 2DGS backward
 }

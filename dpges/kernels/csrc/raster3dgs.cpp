@@ -17,8 +17,7 @@
 //     (T_k = T_{k+1} / (1 - alpha_k)), same loop structure. Each (tile, Gaussian) pair owns
 //     one gradient slot, so there are no races; a second pass sums every Gaussian's slots in a
 //     fixed order, which makes the gradients bitwise deterministic for any thread count.
-#include <torch/extension.h>
-#include <ATen/Parallel.h>
+#include "dpges_torch.h"
 
 #include <algorithm>
 #include <cmath>
@@ -498,8 +497,9 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
 
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "dpges sorted 3DGS rasterizer (stage B), CPU/OpenMP";
-  m.def("forward", &raster3dgs_forward, "sorted 3DGS forward");
-  m.def("backward", &raster3dgs_backward, "sorted 3DGS backward");
+// dpges sorted 3DGS rasterizer (stage B), CPU/OpenMP.
+// Called as torch.ops.dpges_raster3dgs.<op>(...) (positional arguments; schemas inferred from the C++ types).
+TORCH_LIBRARY(dpges_raster3dgs, m) {
+  m.def("forward", &raster3dgs_forward);    // sorted 3DGS forward
+  m.def("backward", &raster3dgs_backward);  // sorted 3DGS backward
 }
