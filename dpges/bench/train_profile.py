@@ -51,8 +51,9 @@ class ProfileConfig:
     data: Path = field(metadata={"exists": True})
     """Dataset folder (e.g. NeRF-Synthetic lego 200x200)."""
     run: Optional[Path] = field(default=None, metadata={"exists": True})
-    """A finished training run of this dataset: stages B and C start from its stage results (the
-    realistic primitive counts); default: a short stage A trained here."""
+    """A training run of this dataset (same preset and mode): stage A starts from its latest stage-A
+    checkpoint and stages B and C from its stage results (the realistic primitive counts);
+    default: stage A from its initial points, B and C from a short stage A trained here."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
     """Preset of the stages profiled (ignored for what --run fixes)."""
     mode: Literal["full", "base", "ges"] = "full"
@@ -180,11 +181,17 @@ def profile_stage(stage, iters: int, warmup: int) -> dict:
             "densify_share_of_mean": statistics.fmean(r.get("densify", 0.0) for r in rows) * 1000.0 / mean_total}
 
 
-def _build(name: str, cfg, data, results: dict, at: float):
-    """The stage as ``dpges train`` builds it, moved to ``at`` of its schedule."""
+def _build(name: str, cfg, data, results: dict, at: float, run: Optional[Path] = None):
+    """The stage as ``dpges train`` builds it, moved to ``at`` of its schedule.  Stage A is restored
+    from ``run``'s ``checkpoints/stage_A.pt`` when there: from its initial points it would hold a
+    fifth of the splats it trains with (4k against the cpu preset's 25k cap on lego)."""
+    from dpges.train.checkpoint import load_checkpoint
     from dpges.train.pipeline import _make_stage
 
     stage = _make_stage(name, cfg, data, torch.device("cpu"), results)
+    ck = Path(run) / "checkpoints" / f"stage_{name}.pt" if run is not None else None
+    if name == "A" and ck is not None and ck.exists():
+        stage.load_state_dict(load_checkpoint(ck)["state"])
     stage.iteration = int(stage.total * at)
     return stage
 
@@ -225,7 +232,7 @@ def run_train_profile(cfg: ProfileConfig) -> int:
     for name in sorted(cfg.stages):
         for threads in cfg.threads:
             torch.set_num_threads(threads)
-            stage = _build(name, rcfg, data, results, cfg.at)
+            stage = _build(name, rcfg, data, results, cfg.at, cfg.run)
             res = profile_stage(stage, cfg.iters, cfg.warmup)
             res["peak_rss_mb"] = _peak_rss_mb()
             res["primitives"] = _count(stage)
