@@ -571,3 +571,20 @@ def test_gradcheck_compiled_peel_and_splat(ext, one_thread):
 
     args = tuple(_leaf(t) for t in (gp.means2d, gp.conics, gp.opacities, gcol, out.trans))
     assert gradcheck(f_splat, args)
+
+
+def test_kernel_threads_split(ext):
+    """Inside kernel_threads(n) torch's own ops see one thread and a kernel call sees n; both are
+    restored after, also when the block raises."""
+    from dpges.kernels._build import kernel_threads
+
+    before = torch.get_num_threads()
+    n = before + 2
+    assert ext.num_threads() == before
+    with pytest.raises(KeyError):
+        with kernel_threads(n):
+            assert torch.get_num_threads() == 1
+            assert ext.num_threads() == n
+            assert torch.get_num_threads() == 1  # restored after the call
+            raise KeyError
+    assert torch.get_num_threads() == before and ext.num_threads() == before

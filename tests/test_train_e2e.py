@@ -104,3 +104,15 @@ def test_resume_after_kill(scene, tmp_path, full_run):
     b_iters = [r["iter"] for r in _log(out) if r.get("stage") == "B" and "loss" in r]
     assert b_iters == sorted(set(b_iters)) and b_iters[-1] == 150  # stage B did not restart from 0
     assert abs(s2["n_gaussians"] - ref["n_gaussians"]) <= 0.2 * ref["n_gaussians"]
+
+
+def test_thread_count_does_not_change_the_result(scene, tmp_path, full_run):
+    """--threads 1 trains the same bits as --threads 2: torch's own ops run on one thread whatever
+    --threads says and the kernels' results do not depend on their thread count
+    (dpges.kernels._build.kernel_threads)."""
+    ref_out, _ = full_run
+    out = tmp_path / "one_thread"
+    cfg = _cfg(scene, out)
+    cfg.threads = 1
+    assert train(cfg, progress=False)["finished"]
+    assert (out / "model.ply").read_bytes() == (ref_out / "model.ply").read_bytes()

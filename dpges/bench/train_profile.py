@@ -16,7 +16,8 @@ every iteration is split by wrapping the functions that do each job (no change t
 * ``data`` — fetching the training image (decoded once, then cached);
 * ``other`` — everything else: Python, parameter activation, small tensor ops, allocations.
 
-Reports the median ms per iteration of each part and the peak resident memory, as a table and
+Threads are split as ``dpges train`` splits them (``dpges.kernels._build.kernel_threads``): the
+compiled kernels on ``--threads``, torch's own ops on one.  Reports the median ms per iteration of each part and the peak resident memory, as a table and
 JSON.  It is the evidence for training-speed work: compare two revisions on one machine in the
 same session (docs/ARCHITECTURE.md).
 """
@@ -200,6 +201,7 @@ def run_train_profile(cfg: ProfileConfig) -> int:
     from dpges.atomic import atomic_write_json, json_safe
     from dpges.bench.machine import code_revision, machine_info
     from dpges.configs import validate_config
+    from dpges.kernels._build import kernel_threads
     from dpges.data.dataset import load_dataset
     from dpges.train.checkpoint import load_checkpoint
     from dpges.train.config import TrainConfig
@@ -231,9 +233,9 @@ def run_train_profile(cfg: ProfileConfig) -> int:
            "parts": list(PARTS), "parts_doc": "see the dpges.bench.train_profile module docstring", "stages": {}}
     for name in sorted(cfg.stages):
         for threads in cfg.threads:
-            torch.set_num_threads(threads)
             stage = _build(name, rcfg, data, results, cfg.at, cfg.run)
-            res = profile_stage(stage, cfg.iters, cfg.warmup)
+            with kernel_threads(threads):  # as dpges train runs them
+                res = profile_stage(stage, cfg.iters, cfg.warmup)
             res["peak_rss_mb"] = _peak_rss_mb()
             res["primitives"] = _count(stage)
             doc["stages"].setdefault(name, {})[str(threads)] = res

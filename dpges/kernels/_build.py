@@ -21,6 +21,7 @@ Backend selection (``resolve_backend``):
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import sys
 import threading
@@ -119,8 +120,62 @@ def load_extension(name: str, sources: list[str], *, announce: bool = True):
 
 
 def _op_namespace(name: str):
-    """``torch.ops.<name>``: the loaded extension's ops, called like a module's functions."""
-    return getattr(torch.ops, name)
+    """The loaded extension's ops (``torch.ops.<name>``), called like a module's functions and
+    run on the kernel thread count (``kernel_threads``)."""
+    return KernelOps(getattr(torch.ops, name))
+
+
+#: threads the compiled kernels run on; None: torch's current count (see ``kernel_threads``)
+_kernel_threads: int | None = None
+
+
+class KernelOps:
+    """``ext.op(*args)`` runs ``torch.ops.<ext>.op`` with torch's thread count (which the kernels'
+    OpenMP regions read through ``at::get_num_threads``) set to the kernel thread count for the
+    duration of the call."""
+
+    def __init__(self, ns):
+        self._ns = ns
+
+    def __getattr__(self, op: str):
+        fn = getattr(self._ns, op)
+
+        def call(*args):
+            n = _kernel_threads
+            before = torch.get_num_threads()
+            if n is None or n == before:
+                return fn(*args)
+            torch.set_num_threads(n)
+            try:
+                return fn(*args)
+            finally:
+                torch.set_num_threads(before)
+
+        call.__name__ = op
+        setattr(self, op, call)  # found directly next time
+        return call
+
+
+@contextlib.contextmanager
+def kernel_threads(n: int):
+    """Within the block, torch's own ops run on one thread and the compiled kernels on ``n``.
+
+    Why (``dpges bench train-profile``, lego, 2 cores): a training iteration runs hundreds of
+    small torch ops (activations, losses, SSIM, Adam on 25k-row tensors).  With two threads each
+    one wakes the second thread (``OMP_WAIT_POLICY=passive``) and they got slower, not faster
+    (stage A 20 ms at one thread, 28 ms at two), while the kernels scale 1.8x.  Splitting made
+    stage A 15 %, B 7 % and C 24 % faster per iteration at 2 threads.  And the kernels' results
+    do not depend on their thread count, so training with ``--threads N`` gives the same bits
+    for every N (tests/test_train_e2e.py)."""
+    global _kernel_threads
+    before, before_k = torch.get_num_threads(), _kernel_threads
+    torch.set_num_threads(1)
+    _kernel_threads = max(1, int(n))
+    try:
+        yield
+    finally:
+        _kernel_threads = before_k
+        torch.set_num_threads(before)
 
 
 def _build_dir(name: str) -> Path | None:

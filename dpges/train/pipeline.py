@@ -16,6 +16,7 @@ reloads the saved configuration and the last checkpoint, RNG states included.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import signal
@@ -28,6 +29,7 @@ import torch
 from dpges.configs import config_to_dict, given_options, option_name
 
 from dpges.atomic import atomic_write_json
+from dpges.kernels._build import kernel_threads
 
 from dpges.data.reader_options import reader_options
 
@@ -282,8 +284,10 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     results: dict = {}
     budget = max_iterations
     interrupted = False
+    # On the CPU: torch's small ops on one thread, the kernels on all (kernels/_build.py says why).
+    threads = kernel_threads(torch.get_num_threads()) if device.type == "cpu" else contextlib.nullcontext()
     try:
-        with _Interrupt() as intr:
+        with _Interrupt() as intr, threads:
             for name in names:
                 res_path = ckdir / f"stage_{name}_result.pt"
                 if res_path.exists():

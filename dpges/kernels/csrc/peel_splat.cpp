@@ -902,6 +902,8 @@ TORCH_LIBRARY(dpges_peel_splat, m) {
     //                d_colours, d_trans]
     m.def("splat_backward", &splat_backward);
     m.def("tile_size", []() -> int64_t { return TS; });
+    // The thread count the launchers would use now (tests of _build.kernel_threads).
+    m.def("num_threads", []() -> int64_t { return num_threads(); });
     m.def("exp_fast", [](const Tensor& x) -> Tensor {
         // The kernels' inline exp, exposed for the accuracy test.
         Tensor xc = x.contiguous();

@@ -343,6 +343,15 @@ std::vector<torch::Tensor> forward_impl(const torch::Tensor& transmats, const to
     alignas(64) T xs[kTile], wmax_l[kTile], cnt_l[kTile];
     FragRow<T> fr;
     for (int c = 0; c < kTile; ++c) xs[c] = T(tg.x0 + c) + T(0.5);
+    // row_done[r]: every pixel of tile row r has terminated (or is off the image), so no later
+    // primitive changes it and the row is skipped: exact, and most of the work behind opaque
+    // surfaces.  n_rows_done == kTile ends the tile.
+    bool row_done[kTile];
+    int n_rows_done = 0;
+    for (int r = 0; r < kTile; ++r) {
+      row_done[r] = r >= tg.h;
+      n_rows_done += row_done[r] ? 1 : 0;
+    }
     for (int p = 0; p < kPix; ++p) {
       st.tr[p] = T(1);
       st.c0[p] = st.c1[p] = st.c2[p] = st.n0[p] = st.n1[p] = st.n2[p] = T(0);
@@ -361,19 +370,20 @@ std::vector<torch::Tensor> forward_impl(const torch::Tensor& transmats, const to
       const T nrm[3] = {nrms[3 * g], nrms[3 * g + 1], nrms[3 * g + 2]};
       for (int c = 0; c < kTile; ++c) wmax_l[c] = cnt_l[c] = T(0);
       for (int32_t row = r0; row <= r1; ++row) {
+        const int rl = row - tg.y0;
+        if (row_done[rl]) continue;
         if (eval_row(M, mx, my, o, xs, T(row) + T(0.5), near_z, c_lo, c_hi, fr) == 0) continue;
-        const int base = (row - tg.y0) * kTile;
+        const int base = rl * kTile;
         fwd_row(fr, base, col, nrm, pos, near_z, far_z, st, wmax_l, cnt_l);
+        T nd = T(0);
+        for (int c = 0; c < kTile; ++c) nd += st.dn[base + c];
+        if (nd == T(kTile)) row_done[rl] = true, ++n_rows_done;
       }
       T wm = T(0), cn = T(0);
       for (int c = 0; c < kTile; ++c) wm = std::max(wm, wmax_l[c]), cn += cnt_l[c];
       pair_wmax[pos] = wm;
       pair_cnt[pos] = int32_t(cn);
-      if (((pos - to[t]) & 31) == 31) {  // stop the tile once every pixel has terminated
-        T nd = T(0);
-        for (int p = 0; p < kPix; ++p) nd += st.dn[p];
-        if (nd == T(kPix)) break;
-      }
+      if (n_rows_done == kTile) break;  // every pixel has terminated; later pairs keep 0 / 0
     }
     for (int32_t row = 0; row < tg.h; ++row)
       for (int32_t cc = 0; cc < tg.w; ++cc) {
@@ -491,7 +501,11 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
     alignas(64) T acc_l[kGrad][kTile];
     FragRow<T> fr;
     for (int c = 0; c < kTile; ++c) xs[c] = T(tg.x0 + c) + T(0.5);
-    int32_t pos_max = -1;
+    // row_last[r]: the last list position blended by any pixel of tile row r; a primitive
+    // after it has no fragment blended in that row (exactly the rows the forward skipped or
+    // where it came after every pixel's last), so the row is skipped.
+    int32_t pos_max = -1, row_last[kTile];
+    for (int r = 0; r < kTile; ++r) row_last[r] = -1;
     for (int p = 0; p < kPix; ++p) {
       const int row = p / kTile, cc = p % kTile;
       if (row >= tg.h || cc >= tg.w) {
@@ -511,6 +525,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
       bs.lastp[p] = i_last[pix];
       bs.medp[p] = i_mpos[pix];
       pos_max = std::max(pos_max, bs.lastp[p]);
+      row_last[row] = std::max(row_last[row], bs.lastp[p]);
     }
     for (int32_t pos = pos_max; pos >= to[t]; --pos) {
       const int32_t gi = tp[pos];
@@ -526,6 +541,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
       for (int q = 0; q < kGrad; ++q)
         for (int c = 0; c < kTile; ++c) acc_l[q][c] = T(0);
       for (int32_t row = r0; row <= r1; ++row) {
+        if (pos > row_last[row - tg.y0]) continue;
         const T y = T(row) + T(0.5);
         if (eval_row(Mg, mx, my, o, xs, y, near_z, c_lo, c_hi, fr) == 0) continue;
         const int base = (row - tg.y0) * kTile;
