@@ -24,6 +24,13 @@ def test_extension_table_is_what_the_ops_load():
     assert all((_build.CSRC / s).is_file() for srcs in _build.EXTENSIONS.values() for s in srcs)
 
 
+class _FakeOps(str):
+    """Stands for torch.ops.<name>: records the kernel thread counts it is given."""
+
+    def set_threads(self, n):
+        self.__dict__.setdefault("threads", []).append(n)
+
+
 @pytest.fixture
 def fake_builds(monkeypatch):
     """cpp_extension.load replaced by a 0.2 s sleep that records how many run at once."""
@@ -47,7 +54,7 @@ def fake_builds(monkeypatch):
 
     names = ["fake_a", "fake_b", "fake_c"]
     monkeypatch.setattr(cpp_extension, "load", load)
-    monkeypatch.setattr(_build, "_op_namespace", lambda name: f"module {name}")
+    monkeypatch.setattr(_build, "_op_namespace", lambda name: _FakeOps(f"module {name}"))
     monkeypatch.setattr(_build, "EXTENSIONS", {n: ["projection.cpp"] for n in names})
     monkeypatch.setattr(_build, "_loaded", {})
     monkeypatch.setattr(_build, "_failed", {})
@@ -113,3 +120,17 @@ def test_extensions_include_only_the_aten_headers():
         assert "torch/extension.h" not in text and "PYBIND11_MODULE" not in text, name
         assert '#include "dpges_torch.h"' in text, name
         assert re.findall(r"TORCH_LIBRARY\((\w+),", text) == [name], name
+
+
+def test_kernel_threads_reach_extensions_loaded_before_and_inside(fake_builds):
+    """kernel_threads(n) gives torch one thread and every extension n: those already loaded and
+    one first loaded inside the block; both get 0 (torch's count) again after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    a = _build.load_extension("fake_a", ["projection.cpp"])
+    with _build.kernel_threads(3):
+        assert torch.get_num_threads() == 1
+        b = _build.load_extension("fake_b", ["projection.cpp"])
+    assert torch.get_num_threads() == before
+    assert a.threads == [0, 3, 0] and b.threads == [3, 0]

@@ -115,4 +115,8 @@ def test_thread_count_does_not_change_the_result(scene, tmp_path, full_run):
     cfg = _cfg(scene, out)
     cfg.threads = 1
     assert train(cfg, progress=False)["finished"]
+    from dpges.kernels import _build
+
+    if "dpges_raster2dgs" not in _build._loaded:
+        pytest.skip("the compiled kernels are unavailable: the reference runs on torch's threads")
     assert (out / "model.ply").read_bytes() == (ref_out / "model.ply").read_bytes()

@@ -1,7 +1,8 @@
 """``dpges bench train-profile``: where a training iteration's time goes, per stage and thread count.
 
-For each stage (A, B, C) it builds the stage as ``dpges train`` does (stage B and C from a finished
-run's stage results when ``--run`` is given, else from a short stage A trained here), moves it to
+For each stage (A, B, C) it builds the stage as ``dpges train`` does (with ``--run``: stage A from
+the run's stage-A checkpoint, B and C from its stage results; else A from its initial points and B,
+C from a short stage A trained here), moves it to
 the middle of its schedule (``--at``, so the scheduled densification of that phase fires at its
 own interval), warms up, and times ``--iters`` iterations at each ``--threads`` count.  The time of
 every iteration is split by wrapping the functions that do each job (no change to the maths):
@@ -62,7 +63,8 @@ class ProfileConfig:
     stages: tuple[str, ...] = ("A", "B", "C")
     """Stages to profile."""
     threads: tuple[int, ...] = (1, 2)
-    """Thread counts to profile at."""
+    """Thread counts to profile at (the compiled kernels' threads; torch's own ops run on one, as in
+    dpges train)."""
     iters: int = field(default=60, metadata={"min": 1})
     """Timed iterations per stage and thread count."""
     warmup: int = field(default=5, metadata={"min": 0})

@@ -67,10 +67,11 @@ class KernelBuildError(RuntimeError):
 
 
 def load_extension(name: str, sources: list[str], *, announce: bool = True):
-    """Build (once) and import the C++ extension ``name`` from files in ``kernels/csrc``.
+    """Build (once) and load the C++ extension ``name`` from files in ``kernels/csrc``.
 
     Args:
-        name: extension module name, e.g. ``"dpges_peel"``; one name per source set.
+        name: extension name, e.g. ``"dpges_peel_splat"``; it is also the namespace of its ops
+            (``TORCH_LIBRARY(name, m)``), so one build of it per process.
         sources: file names relative to ``kernels/csrc``.
         announce: print a line when it has to compile (prebuild announces its builds itself).
     Returns:
@@ -115,45 +116,24 @@ def load_extension(name: str, sources: list[str], *, announce: bool = True):
             msg = f"building C++ kernel '{name}' failed: {exc}"
             _failed[name] = msg
             raise KernelBuildError(msg) from exc
-        _loaded[name] = mod
+        with _lock:
+            mod.set_threads(_kernel_threads or 0)
+            _loaded[name] = mod
         return mod
 
 
 def _op_namespace(name: str):
-    """The loaded extension's ops (``torch.ops.<name>``), called like a module's functions and
-    run on the kernel thread count (``kernel_threads``)."""
-    return KernelOps(getattr(torch.ops, name))
+    """The loaded extension's ops, ``torch.ops.<name>`` (called like a module's functions), set to
+    the current kernel thread count by the caller.  Every extension registers ``set_threads`` / ``num_threads``
+    (csrc/dpges_torch.h); a library without them registered nothing under ``name``."""
+    ns = getattr(torch.ops, name)
+    if not hasattr(ns, "set_threads"):
+        raise RuntimeError(f"the library registers no ops under torch.ops.{name} (TORCH_LIBRARY({name}, m) missing?)")
+    return ns
 
 
 #: threads the compiled kernels run on; None: torch's current count (see ``kernel_threads``)
 _kernel_threads: int | None = None
-
-
-class KernelOps:
-    """``ext.op(*args)`` runs ``torch.ops.<ext>.op`` with torch's thread count (which the kernels'
-    OpenMP regions read through ``at::get_num_threads``) set to the kernel thread count for the
-    duration of the call."""
-
-    def __init__(self, ns):
-        self._ns = ns
-
-    def __getattr__(self, op: str):
-        fn = getattr(self._ns, op)
-
-        def call(*args):
-            n = _kernel_threads
-            before = torch.get_num_threads()
-            if n is None or n == before:
-                return fn(*args)
-            torch.set_num_threads(n)
-            try:
-                return fn(*args)
-            finally:
-                torch.set_num_threads(before)
-
-        call.__name__ = op
-        setattr(self, op, call)  # found directly next time
-        return call
 
 
 @contextlib.contextmanager
@@ -162,20 +142,32 @@ def kernel_threads(n: int):
 
     Why (``dpges bench train-profile``, lego, 2 cores): a training iteration runs hundreds of
     small torch ops (activations, losses, SSIM, Adam on 25k-row tensors).  With two threads each
-    one wakes the second thread (``OMP_WAIT_POLICY=passive``) and they got slower, not faster
-    (stage A 20 ms at one thread, 28 ms at two), while the kernels scale 1.8x.  Splitting made
-    stage A 15 %, B 7 % and C 24 % faster per iteration at 2 threads.  And the kernels' results
-    do not depend on their thread count, so training with ``--threads N`` gives the same bits
-    for every N (tests/test_train_e2e.py)."""
-    global _kernel_threads
+    one wakes the second thread (``OMP_WAIT_POLICY=passive``) and together they got slower, not
+    faster (stage A: 28 ms at two threads against 20 ms at one), while the kernels scale 1.8x.
+    Splitting made stage A 16 %, B 7 % and C 24 % faster per iteration at 2 threads
+    (benchmarks/results/train_profile_split_threads.json).  And as the kernels' results do not
+    depend on their thread count, ``dpges train --threads N`` gives the same bits for every N
+    (tests/test_train_e2e.py).
+
+    The setting is process-wide (torch's thread count and every extension's, loaded now or later
+    in the block): use it from one thread.  If the compiled kernels turn out unavailable inside
+    the block (``resolve_backend`` falls back to the reference), torch gets ``n`` threads back."""
     before, before_k = torch.get_num_threads(), _kernel_threads
+    _set_kernel_threads(max(1, int(n)))
     torch.set_num_threads(1)
-    _kernel_threads = max(1, int(n))
     try:
         yield
     finally:
-        _kernel_threads = before_k
+        _set_kernel_threads(before_k)
         torch.set_num_threads(before)
+
+
+def _set_kernel_threads(n: int | None) -> None:
+    global _kernel_threads
+    with _lock:  # with load_extension's registration: an extension loading meanwhile gets n too
+        _kernel_threads = n
+        for ns in _loaded.values():
+            ns.set_threads(n or 0)
 
 
 def _build_dir(name: str) -> Path | None:
@@ -281,7 +273,7 @@ def resolve_backend(backend: str, *tensors: torch.Tensor, ext: tuple[str, list[s
         tensors: the op's input tensors (their device decides ``auto``).
         ext: ``(name, sources)`` of the compiled extension for this op.
     Returns:
-        ``(kind, module)``: ``("cpp", extension_module)`` or ``("torch", None)``.
+        ``(kind, ops)``: ``("cpp", torch.ops.<extension>)`` or ``("torch", None)``.
     """
     if backend not in ("auto", "cpp", "torch"):
         raise ValueError(f"backend must be 'auto', 'cpp' or 'torch', got {backend!r}")
@@ -301,6 +293,8 @@ def resolve_backend(backend: str, *tensors: torch.Tensor, ext: tuple[str, list[s
     except KernelBuildError as exc:
         if backend == "cpp":
             raise
+        if _kernel_threads is not None:  # the reference does the kernels' work: give torch the threads
+            torch.set_num_threads(_kernel_threads)
         if ext[0] not in _warned:
             _warned.add(ext[0])
             warnings.warn(f"{exc}; falling back to the PyTorch reference (slow)", RuntimeWarning, stacklevel=3)

@@ -73,7 +73,7 @@ def surfel_peel_cpp(*args, **kwargs) -> PeelOutput:
 
     Call as ``surfel_peel_cpp(transmats, colours, eps, means2d, radii, valid, width, height, *,
     background, num_layers=3, w=30.0, near=0.2, normals=None, return_maps=False, ext=None)``;
-    the extension module may also be given as a leading positional argument
+    the extension (``torch.ops.dpges_peel_splat``) may also be given as a leading positional argument
     (``surfel_peel_cpp(ext, transmats, ...)``).  ``ext=None`` loads ``dpges_peel_splat``.
     Shapes and formulas: :class:`~dpges.kernels.peel.PeelOutput`.
     """

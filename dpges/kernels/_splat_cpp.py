@@ -63,7 +63,7 @@ def gaussian_splat_cpp(*args, **kwargs) -> SplatOutput:
     """Compiled :func:`~dpges.kernels.splat.gaussian_splat`.
 
     Call as ``gaussian_splat_cpp(means2d, conics, opacities, colours, depths, radii, valid, trans,
-    depths_adj, d_cull, *, trans_grad=True, return_score=False, ext=None)``; the extension module
+    depths_adj, d_cull, *, trans_grad=True, return_score=False, ext=None)``; the extension
     may also be given as a leading positional argument.  ``ext=None`` loads ``dpges_peel_splat``.
     Shapes and formulas: :class:`~dpges.kernels.splat.SplatOutput`.
     """

@@ -207,7 +207,9 @@ class TrainConfig:
     backend: Literal["auto", "cpp", "torch"] = "auto"
     """Rasterizer implementation (auto: compiled C++ on CPU, reference on GPU)."""
     threads: int = field(default=0, metadata={"min": 0})
-    """CPU threads (0: all cores)."""
+    """CPU threads (0: all cores).  With the compiled kernels they are the kernels' threads and
+    torch's own small ops train on one, so the result does not depend on this number; with
+    --backend torch they are torch's."""
     log_every: int = field(default=20, metadata={"min": 1})
     """Write a log line every N iterations."""
     reuse_stages: Optional[Path] = field(default=None, metadata={"exists": True})

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import os
 import signal
 import sys
 import time
@@ -233,18 +234,44 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     this call (counting all stages), leaving a checkpoint — used by tests to simulate a kill.
 
     Returns a summary dict (stage times, primitive counts, paths)."""
-    from dpges.data.dataset import load_dataset
-    from dpges.scene.ply import save_ply
-
-    from dpges.atomic import check_writable, remove_stale_temps
-
     out = Path(cfg.out)
     cfg.validate()
     if out.exists() and not out.is_dir():
         raise TrainingError(f"OUT {out} is a file, not a folder; choose a folder for the run")
     cfg = _load_config(cfg, out)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    with _threads(cfg):
+        return _train(cfg, out, max_iterations, progress)
+
+
+def _threads(cfg: TrainConfig):
+    """``--threads`` (0: torch's count) for the whole run, restored after.  On the CPU with the
+    compiled kernels they go to the kernels and torch's own ops get one
+    (``kernels/_build.py::kernel_threads``), so the result does not depend on the number; with the
+    reference (``--backend torch``, a GPU) torch gets them."""
+    n = cfg.threads if cfg.threads > 0 else torch.get_num_threads()
+    pre = cfg.resolve()
+    kernels = pre.backend != "torch" and os.environ.get("DPGES_BACKEND") != "torch"
+    if kernels and pick_device(pre.device).type == "cpu":
+        return kernel_threads(n)
+    return _torch_threads(n)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train(cfg: TrainConfig, out: Path, max_iterations: int | None, progress: bool) -> dict:
+    from dpges.data.dataset import load_dataset
+    from dpges.scene.ply import save_ply
+
+    from dpges.atomic import check_writable, remove_stale_temps
+
     pre = cfg.resolve()
     _check_settings(pre)
     device = pick_device(pre.device)
@@ -284,10 +311,8 @@ def train(cfg: TrainConfig, *, max_iterations: int | None = None, progress: bool
     results: dict = {}
     budget = max_iterations
     interrupted = False
-    # On the CPU: torch's small ops on one thread, the kernels on all (kernels/_build.py says why).
-    threads = kernel_threads(torch.get_num_threads()) if device.type == "cpu" else contextlib.nullcontext()
     try:
-        with _Interrupt() as intr, threads:
+        with _Interrupt() as intr:
             for name in names:
                 res_path = ckdir / f"stage_{name}_result.pt"
                 if res_path.exists():

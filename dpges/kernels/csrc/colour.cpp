@@ -35,7 +35,7 @@ void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, Lobe
     o.lobe.resize(M);
     o.rho.resize(3 * M);
     if (grads) o.cs.resize(M), o.e.resize(M), o.lg.resize(M), o.rhog.resize(3 * M), o.trig.resize(4 * M);
-#pragma omp parallel for simd schedule(static)
+#pragma omp parallel for simd schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t i = 0; i < M; ++i) {
         const int64_t n = i / L;
         T lobe, cs, e, lg, rho[3], rhog[3], trig[4];
@@ -74,7 +74,7 @@ void colour_forward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const T
                          bool clamp, T* out) {
     LobeTerms<T> lt;
     if (sb) sb_lobes<T>(sb, dirs, N, L, false, lt);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t n = 0; n < N; ++n) {
         T Y[kMaxCoeffs], c0[3], c[3];
         colour_terms<T>(n, deg, sh, C, sb != nullptr, L, dirs, lt, Y, c0, c);
@@ -88,7 +88,7 @@ void colour_backward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const 
     const int nb = (deg + 1) * (deg + 1);
     LobeTerms<T> lt;
     if (sb) sb_lobes<T>(sb, dirs, N, L, true, lt);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t n = 0; n < N; ++n) {
         const T x = dirs[3 * n], y = dirs[3 * n + 1], z = dirs[3 * n + 2];
         const T* k = sh + n * C * 3;
@@ -196,6 +196,7 @@ std::vector<Tensor> colour_backward(Tensor sh, Tensor sb, Tensor dirs, int64_t d
 // Called as torch.ops.dpges_colour.<op>(...) (positional arguments; schemas inferred from the C++ types).
 TORCH_LIBRARY(dpges_colour, m) {
     // colour_forward(sh, sb, dirs, degree, clamp) -> (N,3); sb empty = SH colour, else SB colour
+    DPGES_THREAD_OPS(m);
     m.def("colour_forward", &colour_forward);
     // colour_backward(sh, sb, dirs, degree, clamp, g_out) -> [d_sh, d_sb, d_dirs]
     m.def("colour_backward", &colour_backward);

@@ -56,7 +56,7 @@ constexpr int CH = 8;         // SIMD chunk: pixels of a tile row per lane loop
 constexpr int NPG_PEEL = 15;  // per-entry peel gradient: transmat 9, colour 3, normal 3
 constexpr int NPG_SPLAT = 9;  // per-entry splat gradient: mean 2, conic 3, opacity 1, colour 3
 
-int num_threads() { return std::max(1, at::get_num_threads()); }
+int num_threads() { return dpges::kernel_threads(); }
 
 // Per-primitive loops shorter than this run on one thread: starting a parallel region costs more
 // than the work (and on a busy machine a region waits for a descheduled thread).
@@ -902,8 +902,7 @@ TORCH_LIBRARY(dpges_peel_splat, m) {
     //                d_colours, d_trans]
     m.def("splat_backward", &splat_backward);
     m.def("tile_size", []() -> int64_t { return TS; });
-    // The thread count the launchers would use now (tests of _build.kernel_threads).
-    m.def("num_threads", []() -> int64_t { return num_threads(); });
+    DPGES_THREAD_OPS(m);
     m.def("exp_fast", [](const Tensor& x) -> Tensor {
         // The kernels' inline exp, exposed for the accuracy test.
         Tensor xc = x.contiguous();

@@ -60,7 +60,7 @@ void check_common(const Tensor& means, const Tensor& quats, const Tensor& scales
 template <typename T>
 void surfels_forward_impl(const Camera<T>& cam, const T* p, const T* q, const T* s, int64_t N, T W, T H, T nr, T qd,
                           T* oM, T* od, T* om, T* orad, T* on, bool* ov, bool* of) {
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t i = 0; i < N; ++i) {
         SurfelOut<T> o;
         surfel_forward<T>(cam, p + 3 * i, q + 4 * i, s + 2 * i, W, H, nr, qd, o);
@@ -96,7 +96,7 @@ template <typename T>
 void surfels_backward_impl(const Camera<T>& cam, const T* p, const T* q, const T* s, const bool* v, const bool* fl,
                            int64_t N, const T* pgM, const T* pgd, const T* pgm, const T* pgn, T* odm, T* odq,
                            T* ods) {
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t i = 0; i < N; ++i) {
         // computed for every surfel (branch-free), then zeroed where the forward was invalid
         T dp[3], dq[4], ds[2];
@@ -147,7 +147,7 @@ GaussOpts<T> make_opts(int64_t width, int64_t height, double near, double cutoff
 template <typename T>
 void gaussians_forward_impl(const Camera<T>& cam, const GaussOpts<T>& op, const T* p, const T* q, const T* s,
                             const T* sg, int64_t N, T* om, T* oc, T* oo, T* od, T* orad, bool* ov) {
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t i = 0; i < N; ++i) {
         GaussOut<T> o;
         gaussian_forward<T>(cam, op, p + 3 * i, q + 4 * i, s + 3 * i, sg[i], o);
@@ -164,7 +164,7 @@ template <typename T>
 void gaussians_backward_impl(const Camera<T>& cam, const GaussOpts<T>& op, const T* p, const T* q, const T* s,
                              const T* sg, const bool* v, int64_t N, const T* pgm, const T* pgc, const T* pgo,
                              const T* pgd, T* odm, T* odq, T* ods, T* odo) {
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t i = 0; i < N; ++i) {
         // computed for every Gaussian (branch-free), then zeroed where the forward was invalid
         T dp[3], dq[4], ds[3], dsg;
@@ -240,6 +240,7 @@ std::vector<Tensor> gaussians_backward(Tensor means, Tensor quats, Tensor scales
 TORCH_LIBRARY(dpges_projection, m) {
     // surfels_forward(means, quats, scales, viewmat, K, width, height, near, qd2)
     //   -> [transmats, depths, means2d, radii, normals, valid, flip]
+    DPGES_THREAD_OPS(m);
     m.def("surfels_forward", &surfels_forward);
     // surfels_backward(means, quats, scales, viewmat, K, valid, flip, g_transmats, g_depths, g_means2d, g_normals)
     //   -> [d_means, d_quats, d_scales]; empty grads mean zero

@@ -333,7 +333,7 @@ std::vector<torch::Tensor> forward_impl(const torch::Tensor& transmats, const to
   int32_t* o_mpos = med_pos.data_ptr<int32_t>();
   T* o_m1 = m1.data_ptr<T>();
   T* o_m2 = m2.data_ptr<T>();
-  const int nthreads = at::get_num_threads();
+  const int nthreads = dpges::kernel_threads();
 
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nthreads) if (n_tiles > 1)
   for (int64_t t = 0; t < n_tiles; ++t) {
@@ -490,7 +490,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
   const int64_t n_tiles = tiles_x * tiles_y;
   const int64_t P = tile_prims.size(0);
   std::vector<A> pair_grad(size_t(P) * kGrad, A(0));
-  const int nthreads = at::get_num_threads();
+  const int nthreads = dpges::kernel_threads();
 
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nthreads) if (n_tiles > 1)
   for (int64_t t = 0; t < n_tiles; ++t) {
@@ -616,6 +616,7 @@ std::vector<torch::Tensor> backward(torch::Tensor transmats, torch::Tensor colou
 // dpges sorted 2DGS rasterizer (CPU, OpenMP).
 // Called as torch.ops.dpges_raster2dgs.<op>(...) (positional arguments; schemas inferred from the C++ types).
 TORCH_LIBRARY(dpges_raster2dgs, m) {
+  DPGES_THREAD_OPS(m);
   m.def("bin", &bin);            // integer pixel boxes and per-tile sorted primitive lists
   m.def("forward", &forward);    // 2DGS forward
   m.def("backward", &backward);  // 2DGS backward

@@ -89,7 +89,7 @@ Binning bin_gaussians(const T* means2d, const T* opac, const T* depths, const T*
   const int64_t ntiles = int64_t(ntx) * nty;
   std::vector<int> trect(4 * M);  // tile rectangle per Gaussian
   std::vector<int64_t> gcount(M, 0);
-  at::parallel_for(0, M, 1024, [&](int64_t b, int64_t e) {
+  dpges::parallel_for(0, M, 1024, [&](int64_t b, int64_t e) {
     for (int64_t g = b; g < e; ++g) {
       const Rect rc = gaussian_rect(means2d, opac, radii, valid, g, W, H);
       if (rc.x0 > rc.x1 || rc.y0 > rc.y1) continue;
@@ -171,7 +171,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* col
   const int64_t* toff = bn.tile_offsets.data_ptr<int64_t>();
   const int32_t* tid = bn.tile_ids.data_ptr<int32_t>();
   // Never more threads than tiles: waking idle OpenMP threads costs more than a tiny image.
-  const int nthreads = int(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), ntiles)));
+  const int nthreads = int(std::max<int64_t>(1, std::min<int64_t>(dpges::kernel_threads(), ntiles)));
 
 #pragma omp parallel num_threads(nthreads)
   {
@@ -262,7 +262,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* co
   const int ntx = (W + kTile - 1) / kTile, nty = (H + kTile - 1) / kTile;
   const int64_t ntiles = int64_t(ntx) * nty;
   // Never more threads than tiles: waking idle OpenMP threads costs more than a tiny image.
-  const int nthreads = int(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), ntiles)));
+  const int nthreads = int(std::max<int64_t>(1, std::min<int64_t>(dpges::kernel_threads(), ntiles)));
 
 #pragma omp parallel num_threads(nthreads)
   {
@@ -413,7 +413,7 @@ std::vector<at::Tensor> raster3dgs_forward(const at::Tensor& means2d, const at::
     const int32_t* pc = pcnt.data_ptr<int32_t>();
     T* mw = maxw.data_ptr<T>();
     int32_t* cn = count.data_ptr<int32_t>();
-    at::parallel_for(0, M, 1024, [&](int64_t b, int64_t e) {
+    dpges::parallel_for(0, M, 1024, [&](int64_t b, int64_t e) {
       for (int64_t g = b; g < e; ++g) {
         T m = T(0);
         int64_t n = 0;
@@ -472,7 +472,7 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
     T* dop = d_o.data_ptr<T>();
     T* dc = d_c.data_ptr<T>();
     T* dd = d_d.data_ptr<T>();
-    at::parallel_for(0, M, 1024, [&](int64_t b, int64_t e) {
+    dpges::parallel_for(0, M, 1024, [&](int64_t b, int64_t e) {
       for (int64_t g = b; g < e; ++g) {
         T acc[kGrad] = {};
         for (int64_t i = goff[g]; i < goff[g + 1]; ++i) {
@@ -500,6 +500,7 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
 // dpges sorted 3DGS rasterizer (stage B), CPU/OpenMP.
 // Called as torch.ops.dpges_raster3dgs.<op>(...) (positional arguments; schemas inferred from the C++ types).
 TORCH_LIBRARY(dpges_raster3dgs, m) {
+  DPGES_THREAD_OPS(m);
   m.def("forward", &raster3dgs_forward);    // sorted 3DGS forward
   m.def("backward", &raster3dgs_backward);  // sorted 3DGS backward
 }
