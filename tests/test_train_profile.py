@@ -44,3 +44,11 @@ def test_instrumented_steps_give_the_same_parameters(tiny_scene, tiny_full_run):
             timed.step()
     for k, v in plain.store.tensors.items():
         assert torch.equal(v, timed.store.tensors[k]), k
+
+
+def test_a_run_of_another_preset_is_refused_by_name(tiny_scene, tiny_full_run, tmp_path, capsys):
+    """--run must have been trained with the profiled --preset (here tiny, not the default cpu)."""
+    rc = main(["bench", "train-profile", str(tiny_scene), "--run", str(tiny_full_run), "--iters", "1",
+               "--out", str(tmp_path / "p.json")])
+    assert rc != 0 and not (tmp_path / "p.json").exists()
+    assert "--preset tiny" in capsys.readouterr().err

@@ -199,6 +199,22 @@ def _build(name: str, cfg, data, results: dict, at: float, run: Optional[Path] =
     return stage
 
 
+def _check_run_matches(cfg: ProfileConfig) -> None:
+    """A --run trained with another preset or mode would load (or fail to load) stages of another
+    shape; say so by name instead."""
+    import json
+
+    from dpges.configs import OptionError
+
+    if cfg.run is None or not (Path(cfg.run) / "config.json").exists():
+        return
+    saved = json.loads((Path(cfg.run) / "config.json").read_text())
+    for key in ("preset", "mode"):
+        if key in saved and saved[key] != getattr(cfg, key):
+            raise OptionError(f"--run {cfg.run} was trained with --{key} {saved[key]}, not {getattr(cfg, key)}: "
+                              f"pass --{key} {saved[key]}")
+
+
 def run_train_profile(cfg: ProfileConfig) -> int:
     from dpges.atomic import atomic_write_json, json_safe
     from dpges.bench.machine import code_revision, machine_info
@@ -209,6 +225,7 @@ def run_train_profile(cfg: ProfileConfig) -> int:
     from dpges.train.config import TrainConfig
 
     validate_config(cfg)
+    _check_run_matches(cfg)
     tcfg = TrainConfig(data=cfg.data, out=Path(cfg.out).parent / "unused", preset=cfg.preset, mode=cfg.mode)
     rcfg = tcfg.resolve(bounded=None)
     data = load_dataset(cfg.data, num_random_points=rcfg.init_points, seed=rcfg.seed)
