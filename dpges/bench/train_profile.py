@@ -1,8 +1,8 @@
 """``dpges bench train-profile``: where a training iteration's time goes, per stage and thread count.
 
-For each stage (A, B, C) it builds the stage as ``dpges train`` does (with ``--run``: stage A from
-the run's stage-A checkpoint, B and C from its stage results; else A from its initial points and B,
-C from a short stage A trained here), moves it to
+For each stage (A, B, C) it builds the stage as ``dpges train`` does (with ``--run``: each stage
+from the run's latest checkpoint of it, else from the run's stage results; without: A from its
+initial points and B, C from a short stage A trained here), moves it to
 the middle of its schedule (``--at``, so the scheduled densification of that phase fires at its
 own interval), warms up, and times ``--iters`` iterations at each ``--threads`` count.  The time of
 every iteration is split by wrapping the functions that do each job (no change to the maths):
@@ -18,8 +18,9 @@ every iteration is split by wrapping the functions that do each job (no change t
 * ``other`` — everything else: Python, parameter activation, small tensor ops, allocations.
 
 Threads are split as ``dpges train`` splits them (``dpges.kernels._build.kernel_threads``): the
-compiled kernels on ``--threads``, torch's own ops on one.  Reports the median ms per iteration of each part and the peak resident memory, as a table and
-JSON.  It is the evidence for training-speed work: compare two revisions on one machine in the
+compiled kernels on ``--threads``, torch's own ops on one.  Reports the median ms per iteration of
+each part, of each compiled kernel's forward and backward (``kernels_median_ms``) and the peak
+resident memory, as tables and JSON.  It is the evidence for training-speed work: compare two revisions on one machine in the
 same session (docs/ARCHITECTURE.md).
 """
 
@@ -53,9 +54,10 @@ class ProfileConfig:
     data: Path = field(metadata={"exists": True})
     """Dataset folder (e.g. NeRF-Synthetic lego 200x200)."""
     run: Optional[Path] = field(default=None, metadata={"exists": True})
-    """A training run of this dataset (same preset and mode): stage A starts from its latest stage-A
-    checkpoint and stages B and C from its stage results (the realistic primitive counts);
-    default: stage A from its initial points, B and C from a short stage A trained here."""
+    """A training run of this dataset (same preset and mode): each stage starts from the run's latest
+    checkpoint of that stage (the primitive counts it really trains with: a finished run's stage C
+    holds all its Gaussians, the stage-B result only the initial ones), else from the run's stage
+    results; default: stage A from its initial points, B and C from a short stage A trained here."""
     preset: Literal["cpu", "paper", "tiny"] = "cpu"
     """Preset of the stages profiled (ignored for what --run fixes)."""
     mode: Literal["full", "base", "ges"] = "full"
@@ -91,11 +93,12 @@ class _Clock:
 
     def __init__(self):
         self.t = defaultdict(float)
+        self.kernels = defaultdict(float)  # "<autograd function>.<forward|backward>" -> seconds
         self._depth = 0
 
-    def wrap(self, part: str, fn, *, outer: bool = False):
+    def wrap(self, part: str, fn, *, outer: bool = False, kernel: str | None = None):
         """``outer``: a total that contains other parts (``Tensor.backward``): timed without
-        hiding the parts inside it."""
+        hiding the parts inside it.  ``kernel``: also credit the time to this kernel's own line."""
         @functools.wraps(fn)
         def timed(*a, **k):
             if outer:
@@ -111,7 +114,10 @@ class _Clock:
             try:
                 return fn(*a, **k)
             finally:
-                self.t[part] += time.perf_counter() - t0
+                dt = time.perf_counter() - t0
+                self.t[part] += dt
+                if kernel is not None:
+                    self.kernels[kernel] += dt
                 self._depth -= 1
 
         return timed
@@ -146,7 +152,8 @@ def instrumented(clock: _Clock):
         for owner, name, part in _targets():
             orig = owner.__dict__[name] if name in owner.__dict__ else getattr(owner, name)
             raw = orig.__func__ if isinstance(orig, staticmethod) else orig
-            wrapped = clock.wrap(part, raw)
+            kernel = f"{owner.__name__}.{name}" if part.startswith("kernels_") else None
+            wrapped = clock.wrap(part, raw, kernel=kernel)
             setattr(owner, name, staticmethod(wrapped) if isinstance(orig, staticmethod) else wrapped)
             saved.append((owner, name, orig))
         orig_bwd = torch.Tensor.backward
@@ -166,7 +173,7 @@ def profile_stage(stage, iters: int, warmup: int) -> dict:
     """Time ``iters`` iterations of a built stage (after ``warmup``): median ms per part."""
     for _ in range(warmup):
         stage.step()
-    rows = []
+    rows, kernel_rows = [], []
     for _ in range(iters):
         clock = _Clock()
         with instrumented(clock):
@@ -178,25 +185,31 @@ def profile_stage(stage, iters: int, warmup: int) -> dict:
         t["other"] = max(total - sum(t.get(p, 0.0) for p in PARTS if p != "other"), 0.0)
         t["total"] = total
         rows.append(t)
+        kernel_rows.append(dict(clock.kernels))
     med = {p: 1000.0 * statistics.median(r.get(p, 0.0) for r in rows) for p in (*PARTS, "total")}
+    names = sorted({k for r in kernel_rows for k in r})
+    kernels = {k: 1000.0 * statistics.median(r.get(k, 0.0) for r in kernel_rows) for k in names}
     mean_total = 1000.0 * statistics.fmean(r["total"] for r in rows)
-    return {"median_ms": med, "mean_total_ms": mean_total, "iters": iters,
+    return {"median_ms": med, "kernels_median_ms": kernels, "mean_total_ms": mean_total, "iters": iters,
             "densify_share_of_mean": statistics.fmean(r.get("densify", 0.0) for r in rows) * 1000.0 / mean_total}
 
 
 def _build(name: str, cfg, data, results: dict, at: float, run: Optional[Path] = None):
-    """The stage as ``dpges train`` builds it, moved to ``at`` of its schedule.  Stage A is restored
-    from ``run``'s ``checkpoints/stage_A.pt`` when there: from its initial points it would hold a
-    fifth of the splats it trains with (4k against the cpu preset's 25k cap on lego)."""
+    """(the stage as ``dpges train`` builds it, moved to ``at`` of its schedule; where it started).
+    A stage is restored from ``run``'s ``checkpoints/stage_<name>.pt`` when there: built from its
+    inputs, stage A would hold a fifth of the splats it trains with (4k against the cpu preset's
+    25k cap on lego) and stage C the 25k Gaussians of stage B instead of the 40k it grows to."""
     from dpges.train.checkpoint import load_checkpoint
     from dpges.train.pipeline import _make_stage
 
     stage = _make_stage(name, cfg, data, torch.device("cpu"), results)
     ck = Path(run) / "checkpoints" / f"stage_{name}.pt" if run is not None else None
-    if name == "A" and ck is not None and ck.exists():
+    start = "its inputs"
+    if ck is not None and ck.exists():
         stage.load_state_dict(load_checkpoint(ck)["state"])
+        start = f"{ck.name} at iteration {stage.iteration}"
     stage.iteration = int(stage.total * at)
-    return stage
+    return stage, start
 
 
 def _check_run_matches(cfg: ProfileConfig) -> None:
@@ -246,17 +259,18 @@ def run_train_profile(cfg: ProfileConfig) -> int:
             a.step()
         results["A"] = a.result()
     if "C" in cfg.stages and rcfg.gaussian_init == "mcmc" and "B" not in results and "B" not in cfg.stages:
-        results["B"] = _build("B", rcfg, data, results, 0.0).result()  # its initial Gaussians
+        results["B"] = _build("B", rcfg, data, results, 0.0)[0].result()  # its initial Gaussians
     doc = {"benchmark": "train-profile", "data": str(cfg.data), "run": str(cfg.run) if cfg.run else None,
            "preset": cfg.preset, "mode": cfg.mode, "at": cfg.at, "machine": machine_info(), "revision": code_revision(),
            "parts": list(PARTS), "parts_doc": "see the dpges.bench.train_profile module docstring", "stages": {}}
     for name in sorted(cfg.stages):
         for threads in cfg.threads:
-            stage = _build(name, rcfg, data, results, cfg.at, cfg.run)
+            stage, start = _build(name, rcfg, data, results, cfg.at, cfg.run)
             with kernel_threads(threads):  # as dpges train runs them
                 res = profile_stage(stage, cfg.iters, cfg.warmup)
             res["peak_rss_mb"] = _peak_rss_mb()
             res["primitives"] = _count(stage)
+            res["start"] = start
             doc["stages"].setdefault(name, {})[str(threads)] = res
             print(f"stage {name}, {threads} thread(s): {res['median_ms']['total']:.1f} ms/iteration", file=sys.stderr)
             if name == "B" and "B" not in results:
@@ -278,12 +292,18 @@ def _count(stage) -> dict:
 
 
 def format_table(doc: dict) -> str:
-    head = ["stage", "threads", *PARTS, "total ms", "peak MB", "primitives"]
+    head = ["stage", "threads", *PARTS, "total ms", "peak MB", "primitives", "started from"]
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for name, by_t in doc["stages"].items():
         for t, r in by_t.items():
             m = r["median_ms"]
             prims = ", ".join(f"{v} {k}" for k, v in r["primitives"].items())
             lines.append(" | ".join([name, t, *(f"{m[p]:.1f}" for p in PARTS), f"{m['total']:.1f}",
-                                     f"{r['peak_rss_mb']:.0f}", prims]))
+                                     f"{r['peak_rss_mb']:.0f}", prims, r.get("start", "?")]))
+    lines += ["", "compiled kernels, median ms per iteration (autograd function.pass):", "",
+              "stage | threads | kernel | ms", "--- | --- | --- | ---"]
+    for name, by_t in doc["stages"].items():
+        for t, r in by_t.items():
+            for k, v in sorted(r.get("kernels_median_ms", {}).items(), key=lambda kv: -kv[1]):
+                lines.append(f"{name} | {t} | {k} | {v:.1f}")
     return "\n".join(lines)
