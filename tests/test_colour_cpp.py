@@ -120,3 +120,20 @@ def test_compiled_colour_is_thread_independent():
         torch.set_num_threads(old)
     for a, b in zip(*outs):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_a_primitives_colour_does_not_depend_on_its_batch(dtype):
+    """The lobes run in fixed SIMD blocks with no scalar tail (csrc/colour.cpp::sb_lobes): a
+    primitive gets the same bits whether it sits at the start, the middle or the end of the batch
+    (vector libm rounds differently from scalar libm, so a tail loop would break this)."""
+    sh, sb, means, campos = _inputs(203, 9, dtype, seed=4, lobes=3)
+    full = _run(lambda: sb_colour(sh, sb, view_dirs(means, campos), 2, backend="cpp"), [sh, sb, means], 0)
+    for lo, hi in ((0, 1), (5, 22), (101, 203), (190, 203)):
+        sl = [x.detach()[lo:hi].clone().requires_grad_(True) for x in (sh, sb, means)]
+        out = sb_colour(sl[0], sl[1], view_dirs(sl[2], campos), 2, backend="cpp")
+        g = torch.randn(full[0].shape, generator=torch.Generator().manual_seed(1)).to(dtype)[lo:hi]
+        grads = torch.autograd.grad(out, sl, g)
+        assert torch.equal(out, full[0][lo:hi]), (lo, hi)
+        for a, b in zip(grads, full[1:]):
+            assert torch.equal(a, b[lo:hi]), (lo, hi)

@@ -3,6 +3,7 @@
 // independent of the thread count.  Python side: dpges/kernels/_colour_cpp.py.
 #include "dpges_torch.h"
 
+#include <algorithm>
 #include <vector>
 
 #include "colour_math.h"
@@ -13,12 +14,13 @@ using namespace dpges::colour;
 namespace {
 
 constexpr int kMaxCoeffs = 16;
+//: (primitive, lobe) entries per SIMD block: a whole number of vectors for float and double on
+//: SSE2, AVX2 and AVX-512, so every entry runs through the same vector code (no scalar tail)
+constexpr int kLanes = 16;
 
-// Per (primitive, lobe): lobe value max(0, v.mu)^e and rho = softplus(rgb), written branch-free
-// in one flat loop so that gcc can vectorise sin/cos/exp/log (libmvec).
-// Per (primitive, lobe) quantities of the spherical-beta colour, computed branch-free in one flat
-// loop so that gcc can vectorise sin/cos/exp/log (libmvec); the per-primitive loops then need no
-// transcendental functions.
+// Per (primitive, lobe) quantities of the spherical-beta colour, computed branch-free in SIMD
+// blocks so that gcc vectorises sin/cos/exp/log/log1p (libmvec); the per-primitive loops then need
+// no transcendental functions.
 template <typename T>
 struct LobeTerms {
     // one entry per (primitive, lobe): value max(0, v.mu)^e, cos = v.mu, e, log(cos) (0 if cos <= 0)
@@ -29,23 +31,48 @@ struct LobeTerms {
     std::vector<T> trig;
 };
 
+// Entries are processed in fixed blocks of kLanes (the last one padded with copies of its first
+// entry), gathered into lane arrays and evaluated by one fixed-length `omp simd` loop: the same
+// machine code for every entry whatever the thread count and N, and for the forward (grads
+// false) and the backward (grads true), which only differ in what they store.
 template <typename T>
 void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, LobeTerms<T>& o) {
     const int64_t M = N * L;
     o.lobe.resize(M);
     o.rho.resize(3 * M);
     if (grads) o.cs.resize(M), o.e.resize(M), o.lg.resize(M), o.rhog.resize(3 * M), o.trig.resize(4 * M);
-#pragma omp parallel for simd schedule(static) num_threads(dpges::kernel_threads())
-    for (int64_t i = 0; i < M; ++i) {
-        const int64_t n = i / L;
-        T lobe, cs, e, lg, rho[3], rhog[3], trig[4];
-        sb_lobe_terms<T>(sb + 6 * i, dirs[3 * n], dirs[3 * n + 1], dirs[3 * n + 2], lobe, cs, e, lg, rho, rhog, trig);
-        o.lobe[i] = lobe;
-        for (int ch = 0; ch < 3; ++ch) o.rho[3 * i + ch] = rho[ch];
-        if (grads) {
-            o.cs[i] = cs, o.e[i] = e, o.lg[i] = lg;
-            for (int ch = 0; ch < 3; ++ch) o.rhog[3 * i + ch] = rhog[ch];
-            for (int j = 0; j < 4; ++j) o.trig[4 * i + j] = trig[j];
+    const int64_t blocks = (M + kLanes - 1) / kLanes;
+#pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads()) if (blocks > 64)
+    for (int64_t b = 0; b < blocks; ++b) {
+        const int64_t i0 = b * kLanes;
+        const int n_in = int(std::min<int64_t>(kLanes, M - i0));
+        alignas(64) T p[6][kLanes], dx[kLanes], dy[kLanes], dz[kLanes];
+        // the lane results, one array per LobeTerm field (SoA: a struct copy does not vectorise)
+        alignas(64) T lobe[kLanes], cs[kLanes], e[kLanes], lg[kLanes], rho[3][kLanes], rhog[3][kLanes],
+            trig[4][kLanes];
+        for (int j = 0; j < kLanes; ++j) {
+            const int64_t i = i0 + (j < n_in ? j : 0), n = i / L;
+            for (int q = 0; q < 6; ++q) p[q][j] = sb[6 * i + q];
+            dx[j] = dirs[3 * n], dy[j] = dirs[3 * n + 1], dz[j] = dirs[3 * n + 2];
+        }
+#pragma omp simd
+        for (int j = 0; j < kLanes; ++j) {
+            LobeTerm<T> t;
+            sb_lobe_terms<T>(p[0][j], p[1][j], p[2][j], p[3][j], p[4][j], p[5][j], dx[j], dy[j], dz[j], t);
+            lobe[j] = t.lobe, cs[j] = t.cs, e[j] = t.e, lg[j] = t.lg;
+            rho[0][j] = t.rho0, rho[1][j] = t.rho1, rho[2][j] = t.rho2;
+            rhog[0][j] = t.rhog0, rhog[1][j] = t.rhog1, rhog[2][j] = t.rhog2;
+            trig[0][j] = t.st, trig[1][j] = t.ct, trig[2][j] = t.sp, trig[3][j] = t.cp;
+        }
+        for (int j = 0; j < n_in; ++j) {
+            const int64_t i = i0 + j;
+            o.lobe[i] = lobe[j];
+            for (int ch = 0; ch < 3; ++ch) o.rho[3 * i + ch] = rho[ch][j];
+            if (grads) {
+                o.cs[i] = cs[j], o.e[i] = e[j], o.lg[i] = lg[j];
+                for (int ch = 0; ch < 3; ++ch) o.rhog[3 * i + ch] = rhog[ch][j];
+                for (int q = 0; q < 4; ++q) o.trig[4 * i + q] = trig[q][j];
+            }
         }
     }
 }

@@ -3,6 +3,7 @@
 // colour.cpp.  Reference: dpges/kernels/colour.py (eval_sh, sh_colour, sb_colour), METHOD.md §2.3.
 #pragma once
 #include "dpges_common.h"
+#include "vector_math.h"
 
 namespace dpges {
 namespace colour {
@@ -68,27 +69,41 @@ DPGES_HD void sh_basis_vjp(int deg, T x, T y, T z, const T* a, T* dd) {
              T(C3[5]) * (xx - yy) * a[14];
 }
 
-// One spherical-beta lobe of one primitive, branch-free (so a flat loop over lobes vectorises):
-// p = raw (r, g, b, theta, phi, b~); mu = (sin th cos ph, sin th sin ph, cos th), e = 4 exp(b~),
-// cs = v . mu, lobe = max(0, cs)^e, lg = log cs (0 where cs <= 0), rho = softplus_beta(rgb) with
-// torch's linear branch above beta x > 20, rhog = d rho / d rgb, trig = (sin th, cos th, sin ph, cos ph).
+// rho = softplus_beta(raw) with torch's linear branch above beta raw > 20, and d rho / d raw.
 template <typename T>
-DPGES_HD void sb_lobe_terms(const T* p, T x, T y, T z, T& lobe, T& cs, T& e, T& lg, T* rho, T* rhog, T* trig) {
-    const T st = std::sin(p[3]), ct = std::cos(p[3]), sp = std::sin(p[4]), cp = std::cos(p[4]);
-    cs = st * cp * x + st * sp * y + ct * z;
-    e = T(4) * std::exp(p[5]);
-    const bool pos = cs > T(0);
-    lg = pos ? std::log(pos ? cs : T(1)) : T(0);
-    const T lv = std::exp(e * lg);
-    lobe = pos ? lv : T(0);
-    for (int ch = 0; ch < 3; ++ch) {
-        const T bx = T(kSBBeta) * p[ch];
-        const bool lin = bx > T(kSoftplusThreshold);
-        const T ex = std::exp(lin ? T(0) : bx);
-        rho[ch] = lin ? p[ch] : std::log1p(ex) / T(kSBBeta);
-        rhog[ch] = lin ? T(1) : ex / (T(1) + ex);
-    }
-    trig[0] = st, trig[1] = ct, trig[2] = sp, trig[3] = cp;
+DPGES_HD void sb_softplus(T raw, T& rho, T& rhog) {
+    const T bx = T(kSBBeta) * raw;
+    const bool lin = bx > T(kSoftplusThreshold);
+    const T ex = std::exp(lin ? T(0) : bx);
+    rho = lin ? raw : std::log1p(ex) / T(kSBBeta);
+    rhog = lin ? T(1) : ex / (T(1) + ex);
+}
+
+// The per-(primitive, lobe) terms of the spherical-beta colour (fields, not arrays, so that a
+// SIMD lane loop can hold one per lane).
+template <typename T>
+struct LobeTerm {
+    T lobe, cs, e, lg;         // max(0, v.mu)^e, v.mu, e, log(v.mu) (0 where v.mu <= 0)
+    T rho0, rho1, rho2;        // softplus_beta(rgb)
+    T rhog0, rhog1, rhog2;     // its derivative
+    T st, ct, sp, cp;          // sin th, cos th, sin ph, cos ph
+};
+
+// One spherical-beta lobe of one primitive, branch-free (so a lane loop over lobes vectorises):
+// raw (r, g, b, theta, phi, b~); mu = (sin th cos ph, sin th sin ph, cos th), e = 4 exp(b~),
+// cs = v . mu, lobe = max(0, cs)^e = exp(e log cs), rho = softplus_beta(rgb).
+template <typename T>
+DPGES_HD void sb_lobe_terms(T r, T g, T b, T theta, T phi, T bt, T x, T y, T z, LobeTerm<T>& o) {
+    o.st = vmath::sin(theta), o.ct = vmath::cos(theta), o.sp = vmath::sin(phi), o.cp = vmath::cos(phi);
+    o.cs = o.st * o.cp * x + o.st * o.sp * y + o.ct * z;
+    o.e = T(4) * std::exp(bt);
+    const bool pos = o.cs > T(0);
+    o.lg = pos ? std::log(pos ? o.cs : T(1)) : T(0);
+    const T lv = std::exp(o.e * o.lg);
+    o.lobe = pos ? lv : T(0);
+    sb_softplus(r, o.rho0, o.rhog0);
+    sb_softplus(g, o.rho1, o.rhog1);
+    sb_softplus(b, o.rho2, o.rhog2);
 }
 
 }  // namespace colour

@@ -34,16 +34,8 @@
 
 #include "peel_math.h"
 #include "splat_math.h"
+#include "vector_math.h"  // exp/expf in the `omp simd` lane loops: glibc's libmvec
 
-// Vector variants of exp/expf exist in glibc's libmvec (linked through libm's AS_NEEDED), but
-// <math.h> only declares them under -ffast-math.  Declaring them here lets gcc vectorise the
-// pixel loops without -ffast-math (which would drop NaN/inf semantics).
-#if defined(__x86_64__) && defined(__GLIBC__) && defined(_OPENMP)
-#pragma omp declare simd notinbranch
-extern "C" float expf(float);
-#pragma omp declare simd notinbranch
-extern "C" double exp(double);
-#endif
 
 namespace {
 
@@ -804,11 +796,7 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
                     }
                 }
                 T* dst = part.data() + size_t(te[q]) * NPG_SPLAT;
-                for (int k = 0; k < NPG_SPLAT; ++k) {
-                    T v = T(0);
-                    for (int j = 0; j < CH; ++j) v += acc[k][j];
-                    dst[k] = v;
-                }
+                for (int k = 0; k < NPG_SPLAT; ++k) dst[k] = lane_sum<T, CH>(acc[k]);
             }
             if (d_tr) {
                 for (int py = Y0; py <= Y1; ++py)

@@ -20,15 +20,8 @@
 #include <vector>
 
 #include "raster2dgs_math.h"
+#include "vector_math.h"  // exp/expf in the `omp simd` lane loops: glibc's libmvec
 
-// Let gcc vectorise exp/expf in `omp simd` loops with glibc's libmvec (glibc declares the SIMD
-// variants only under -ffast-math, which we avoid because it removes NaN semantics).
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__)
-extern "C" {
-__attribute__((simd("notinbranch"))) float expf(float) noexcept;
-__attribute__((simd("notinbranch"))) double exp(double) noexcept;
-}
-#endif
 
 namespace {
 
@@ -548,11 +541,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
         bwd_row(fr, base, M, xs, y, o, col, nrm, pos, near_z, far_z, bs, acc_l);
       }
       A* dst = pair_grad.data() + size_t(pos) * kGrad;
-      for (int q = 0; q < kGrad; ++q) {
-        A s = A(0);
-        for (int c = 0; c < kTile; ++c) s += A(acc_l[q][c]);
-        dst[q] = s;
-      }
+      for (int q = 0; q < kGrad; ++q) dst[q] = dpges::lane_sum<A, kTile>(acc_l[q]);
     }
   }
 

@@ -10,7 +10,7 @@
 // (rows T_u = M[0..2], T_v = M[3..5], T_w = M[6..8]), projected centre m and opacity o:
 //   k = x T_w - T_u, l = y T_w - T_v, p = k x l; no fragment if p2 == 0;
 //   (u, v) = (p0 / p2, p1 / p2);  rho3 = u^2 + v^2;  rho2 = 2 |(x, y) - m|^2  (low-pass, 2DGS)
-//   rho = min(rho3, rho2);  G = exp(-rho / 2);  alpha = min(0.99, o G)
+//   rho = min(rho3, rho2);  G = exp(-rho / 2) (exp_fast, vector_math.h);  alpha = min(0.99, o G)
 //   z = u T_w0 + v T_w1 + T_w2 if rho3 <= rho2 else T_w2 (the centre depth)
 //   the fragment exists iff z >= near and alpha >= 1/255 (and the pixel is inside g's box).
 // Front to back in (centre depth, index) order from T = 1: T_next = T (1 - alpha); if
@@ -20,6 +20,7 @@
 #include <cstdint>
 
 #include "dpges_common.h"
+#include "vector_math.h"  // exp_fast
 
 namespace dpges {
 namespace r2 {
@@ -66,7 +67,7 @@ DPGES_HD bool eval_fragment(const T* M, T mx, T my, T opac, T x, T y, T near_z, 
   f.use3d = rho3 <= rho2;
   const T rho = f.use3d ? rho3 : rho2;
   f.z = f.use3d ? (f.u * M[6] + f.v * M[7] + M[8]) : M[8];
-  f.G = std::exp(T(-0.5) * rho);
+  f.G = exp_fast(T(-0.5) * rho);  // inline: a vector-libm call spills the lane loop's registers
   f.oG = opac * f.G;
   f.alpha = f.oG > T(kMaxAlpha) ? T(kMaxAlpha) : f.oG;
   // NaN-safe: a NaN makes the comparisons false and the fragment is dropped.  oG >= 1/255 is

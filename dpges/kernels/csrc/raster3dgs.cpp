@@ -12,7 +12,7 @@
 //     sorted without a per-tile sort.
 //   * forward: OpenMP over tiles (dynamic); per tile the pixel state lives in small arrays and
 //     the innermost loop runs over the 16 pixels of one tile row for one Gaussian, written with
-//     selects so that gcc vectorises it (exp through libmvec, see below).
+//     selects so that gcc vectorises it (exp inline: exp_fast, vector_math.h).
 //   * backward: per pixel back to front from the saved last contributor and final T
 //     (T_k = T_{k+1} / (1 - alpha_k)), same loop structure. Each (tile, Gaussian) pair owns
 //     one gradient slot, so there are no races; a second pass sums every Gaussian's slots in a
@@ -25,15 +25,7 @@
 #include <vector>
 
 #include "raster3dgs_math.h"
-
-// Let gcc vectorise exp/expf in `omp simd` loops with glibc's libmvec (glibc only declares the
-// SIMD variants under -ffast-math, which we do not use because it removes NaN semantics).
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__)
-extern "C" {
-__attribute__((simd("notinbranch"))) float expf(float) noexcept;
-__attribute__((simd("notinbranch"))) double exp(double) noexcept;
-}
-#endif
+#include "vector_math.h"  // exp_fast: an inline exp for the `omp simd` lane loops
 
 namespace {
 
@@ -213,7 +205,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* col
           for (int c = 0; c < kTile; ++c) {
             const T dx = px[c] - g.mx;
             const T pw = conic_power(g.a, g.b, g.c, dx, dy);
-            const T v = g.o * std::exp(pw);
+            const T v = g.o * exp_fast(pw);
             const T alpha = clamp_alpha(v);
             const bool ok = contributes(std::fabs(dx) <= g.r, pw, v) & (dn[c] == T(0));
             const T t = Trr[c];
@@ -320,7 +312,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* co
           for (int c = 0; c < kTile; ++c) {
             const T dx = px[c] - g.mx;
             const T pw = conic_power(g.a, g.b, g.c, dx, dy);
-            const T G = std::exp(pw);
+            const T G = exp_fast(pw);
             const T v = g.o * G;
             const T alpha = clamp_alpha(v);
             const bool ok = contributes(std::fabs(dx) <= g.r, pw, v) & (k <= lr[c]);

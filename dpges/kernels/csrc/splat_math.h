@@ -10,61 +10,11 @@
 #pragma once
 #include <cmath>
 #include <cstdint>
-#include <cstring>
 
 #include "dpges_common.h"
+#include "vector_math.h"  // exp_fast
 
 namespace dpges {
-
-/// exp(x), inline, so that SIMD lane loops need no library call (a vector-libm call spills
-/// every live register; this halved the splat backward here).  x = n ln2 + r with
-/// n = round(x / ln2), |r| <= ln2/2, ln2 split Cody-Waite style (n ln2_hi is exact); exp(r) by
-/// its Taylor series (degree 7 for float: remainder r^8/8! < 6e-9; degree 13 for double:
-/// r^14/14! < 5e-18, both below half an ulp); times 2^n built in the exponent bits.  x is
-/// clamped to [-87, 88] (float) / [-708, 709] (double): no overflow; below the clamp the exact
-/// result is denormal or 0, and every caller compares it with 1/255 anyway.  Max error measured
-/// against std::exp: see tests/test_kernels_cpp.py::test_exp_fast_accuracy.
-DPGES_HD float exp_fast(float x) {
-    x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
-    const float n = std::nearbyint(x * 1.44269504088896341f);
-    const float r = (x - n * 0.693359375f) + n * 2.12194440054690583e-4f;  // ln2 = hi - lo
-    float p = 1.0f / 5040.0f;
-    p = p * r + 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    p = p * r + 1.0f;
-    const int32_t bits = (int32_t(n) + 127) << 23;
-    float s;
-    std::memcpy(&s, &bits, sizeof s);
-    return p * s;
-}
-
-DPGES_HD double exp_fast(double x) {
-    x = x < -708.0 ? -708.0 : (x > 709.0 ? 709.0 : x);
-    const double n = std::nearbyint(x * 1.4426950408889634074);
-    const double r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
-    double p = 1.0 / 6227020800.0;  // 1/13!
-    p = p * r + 1.0 / 479001600.0;
-    p = p * r + 1.0 / 39916800.0;
-    p = p * r + 1.0 / 3628800.0;
-    p = p * r + 1.0 / 362880.0;
-    p = p * r + 1.0 / 40320.0;
-    p = p * r + 1.0 / 5040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    const int64_t bits = (int64_t(n) + 1023) << 52;
-    double s;
-    std::memcpy(&s, &bits, sizeof s);
-    return p * s;
-}
 
 /// Gaussian power at offset (dx, dy) = pixel - mean for conic (a, b, c).
 template <typename T>
