@@ -10,7 +10,7 @@ parts and the machine's drift blur a kernel change of 10-30 %.  This script isol
    (fastest of ``--reps`` calls, one kernel thread by default: the work is deterministic, so the
    minimum is the time least disturbed by other processes).
 3. ``compare OLD NEW``: runs ``time`` from each tree (``PYTHONPATH`` and a separate
-   ``DPGES_BUILD_DIR`` per tree), alternating OLD, NEW, OLD, NEW, ... ``--rounds`` times, and
+   ``DPGES_BUILD_DIR`` per tree), alternating OLD, NEW, NEW, OLD, ... ``--rounds`` times, and
    prints per call the fastest over rounds and the ratio OLD / NEW.  Alternating keeps the ratio
    honest on a machine whose speed drifts.
 
@@ -35,7 +35,7 @@ SKIP = {"set_threads", "num_threads", "exp_fast"}
 
 
 class _Recorder:
-    """Stands in for ``torch.ops.<ext>``: forwards every call and keeps the first call's arguments."""
+    """Stands in for ``torch.ops.<ext>``: forwards every call and keeps its arguments."""
 
     def __init__(self, name, ns, calls):
         self._name, self._ns, self._calls = name, ns, calls
@@ -91,8 +91,10 @@ def time_ops(inputs: Path, reps: int, threads: int) -> dict:
 
     from dpges.kernels import _build as kb
 
+    import dpges
+
     captured = torch.load(inputs, weights_only=False)
-    res = {}
+    res = {"_tree": str(Path(dpges.__file__).resolve().parent.parent)}
     with kb.kernel_threads(threads):
         for stage, entry in captured.items():
             for key, args in sorted(entry["calls"].items()):
@@ -118,19 +120,25 @@ def compare(old: Path, new: Path, inputs: Path, rounds: int, reps: int, threads:
     sides = {"old": old, "new": new}
     per: dict[str, dict[str, list[float]]] = {"old": {}, "new": {}}
     for r in range(rounds):
-        for side, tree in sides.items():
+        order = ["old", "new"] if r % 2 == 0 else ["new", "old"]  # drift favours neither side
+        for side in order:
+            tree = sides[side]
             env = {**os.environ, "PYTHONPATH": str(tree), "DPGES_BUILD_DIR": str(Path(tree) / ".kbuild")}
             proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "time", str(inputs), "--reps",
                                    str(reps), "--threads", str(threads)], env=env, cwd="/", capture_output=True,
                                   text=True)
             if proc.returncode != 0:
                 sys.exit(f"{side} ({tree}) failed:\n{proc.stderr[-3000:]}")
-            for k, v in json.loads(proc.stdout.strip().splitlines()[-1]).items():
+            got = json.loads(proc.stdout.strip().splitlines()[-1])
+            imported = Path(got.pop("_tree"))
+            if imported != Path(tree).resolve():
+                sys.exit(f"{side}: the timing run imported dpges from {imported}, not {tree}")
+            for k, v in got.items():
                 per[side].setdefault(k, []).append(v)
             print(f"round {r + 1}/{rounds}: {side} done", file=sys.stderr)
     rows = []
-    for k in per["old"]:
-        o, n = min(per["old"][k]), min(per["new"].get(k, [float("nan")]))
+    for k in sorted(set(per["old"]) | set(per["new"])):  # an op only one side has: nan on the other
+        o, n = min(per["old"].get(k, [float("nan")])), min(per["new"].get(k, [float("nan")]))
         rows.append({"op": k, "old_ms": o, "new_ms": n, "ratio": o / n if n else float("nan")})
     print("stage op | old ms | new ms | old / new")
     print("--- | --- | --- | ---")

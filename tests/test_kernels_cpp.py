@@ -500,7 +500,7 @@ def test_score_is_the_max_normalised_contribution(ext):
 
 
 def test_exp_fast_accuracy(ext):
-    """The kernels' inline exp (splat_math.h) against exact exp: relative error below one float32
+    """The kernels' inline exp (vector_math.h) against exact exp: relative error below one float32
     epsilon (measured 0.62 eps; torch's float32 exp: 0.52 eps) and below 4e-16 in float64
     (measured 2.2e-16), over its whole range; clamped (finite) beyond."""
     x64 = torch.linspace(-87.0, 88.0, 400001, dtype=F64)

@@ -75,7 +75,7 @@ DPGES_HD void sb_softplus(T raw, T& rho, T& rhog) {
     const T bx = T(kSBBeta) * raw;
     const bool lin = bx > T(kSoftplusThreshold);
     const T ex = std::exp(lin ? T(0) : bx);
-    rho = lin ? raw : std::log1p(ex) / T(kSBBeta);
+    rho = lin ? raw : vmath::log1p(ex) / T(kSBBeta);
     rhog = lin ? T(1) : ex / (T(1) + ex);
 }
 

@@ -13,7 +13,10 @@
 // std::cos(x) of one argument into a single sincos call, which it cannot vectorise, and the whole
 // loop then stays scalar.  The aliases are declared `const` (as libm's builtins are under
 // -fno-math-errno): a call that may write memory cannot be if-converted, which also keeps the
-// loop scalar.  log1p's SIMD variants came with glibc 2.35 (older: scalar log1p).
+// loop scalar.  libmvec came with glibc 2.22 and its log1p with 2.35: before 2.35 vmath::log1p
+// is computed from log (Kahan's log(u) x / (u - 1), u = 1 + x, a few ulp), because one scalar
+// call would keep the whole loop scalar.  Define DPGES_NO_LIBMVEC to build without libmvec
+// (every loop calling these functions is then scalar; results change in the last bits).
 #pragma once
 #include <cmath>
 #include <cstdint>
@@ -21,14 +24,21 @@
 
 #include "dpges_common.h"
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__) && !defined(__CUDACC__)
+// (__GLIBC_PREREQ is only defined with glibc: tested in a nested #if)
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__) && \
+    !defined(__CUDACC__) && !defined(DPGES_NO_LIBMVEC)
+#if __GLIBC_PREREQ(2, 22)
 #define DPGES_LIBMVEC 1
+#endif
+#endif
+#if defined(DPGES_LIBMVEC)
 extern "C" {
 __attribute__((simd("notinbranch"))) float expf(float) noexcept;
 __attribute__((simd("notinbranch"))) double exp(double) noexcept;
 __attribute__((simd("notinbranch"))) float logf(float) noexcept;
 __attribute__((simd("notinbranch"))) double log(double) noexcept;
 #if __GLIBC_PREREQ(2, 35)
+#define DPGES_LIBMVEC_LOG1P 1
 __attribute__((simd("notinbranch"))) float log1pf(float) noexcept;
 __attribute__((simd("notinbranch"))) double log1p(double) noexcept;
 #endif
@@ -41,6 +51,27 @@ __attribute__((simd("notinbranch"), const)) double dpges_vcos(double) noexcept _
 
 namespace dpges {
 
+/// t rounded to the nearest integer, ties to even (|t| < 2^22 float, 2^51 double).  x86-64
+/// without SSE4.1 (DPGES_NO_NATIVE builds) has no vector round instruction, and gcc leaves every
+/// loop that calls nearbyint scalar; adding and subtracting 1.5 * 2^23 (2^52) rounds the same
+/// way in the default rounding mode.  Those targets have no FMA either, so the add cannot be
+/// contracted with a product before it: both spellings give the same result.
+DPGES_HD float round_even(float t) {
+#if defined(__x86_64__) && !defined(__SSE4_1__) && !defined(__CUDACC__)
+    return (t + 12582912.0f) - 12582912.0f;
+#else
+    return std::nearbyint(t);
+#endif
+}
+
+DPGES_HD double round_even(double t) {
+#if defined(__x86_64__) && !defined(__SSE4_1__) && !defined(__CUDACC__)
+    return (t + 6755399441055744.0) - 6755399441055744.0;
+#else
+    return std::nearbyint(t);
+#endif
+}
+
 /// exp(x), inline, so that SIMD lane loops need no library call (a vector-libm call spills
 /// every live register; this halved the splat backward here).  x = n ln2 + r with
 /// n = round(x / ln2), |r| <= ln2/2, ln2 split Cody-Waite style (n ln2_hi is exact); exp(r) by
@@ -51,7 +82,7 @@ namespace dpges {
 /// against std::exp: see tests/test_kernels_cpp.py::test_exp_fast_accuracy.
 DPGES_HD float exp_fast(float x) {
     x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
-    const float n = std::nearbyint(x * 1.44269504088896341f);
+    const float n = round_even(x * 1.44269504088896341f);
     const float r = (x - n * 0.693359375f) + n * 2.12194440054690583e-4f;  // ln2 = hi - lo
     float p = 1.0f / 5040.0f;
     p = p * r + 1.0f / 720.0f;
@@ -69,7 +100,7 @@ DPGES_HD float exp_fast(float x) {
 
 DPGES_HD double exp_fast(double x) {
     x = x < -708.0 ? -708.0 : (x > 709.0 ? 709.0 : x);
-    const double n = std::nearbyint(x * 1.4426950408889634074);
+    const double n = round_even(x * 1.4426950408889634074);
     const double r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
     double p = 1.0 / 6227020800.0;  // 1/13!
     p = p * r + 1.0 / 479001600.0;
@@ -117,6 +148,16 @@ template <typename T>
 inline T sin(T x) { return std::sin(x); }
 template <typename T>
 inline T cos(T x) { return std::cos(x); }
+#endif
+#if defined(DPGES_LIBMVEC) && !defined(DPGES_LIBMVEC_LOG1P)
+template <typename T>
+inline T log1p(T x) {
+    const T u = T(1) + x;
+    return u == T(1) ? x : std::log(u) * x / (u - T(1));
+}
+#else
+template <typename T>
+inline T log1p(T x) { return std::log1p(x); }
 #endif
 }  // namespace vmath
 }  // namespace dpges
