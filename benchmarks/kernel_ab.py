@@ -67,11 +67,11 @@ def capture(data: Path, run: Path, out: Path) -> None:
     scene = load_dataset(data, num_random_points=rcfg.init_points, seed=rcfg.seed)
     rcfg = cfg.resolve(bounded=scene.bounded)
     results = {k: load_checkpoint(run / "checkpoints" / f"stage_{k}_result.pt")["result"] for k in "AB"}
+    for ext in kb.EXTENSIONS:  # loaded once, so that every stage's calls go through the recorders
+        _load(ext)
     captured = {}
     for name in "ABC":
         calls: dict = {}
-        for ext in kb.EXTENSIONS:
-            _load(ext)
         stage, start = _build(name, rcfg, scene, results, 0.5, run)
         saved = dict(kb._loaded)
         try:
