@@ -356,6 +356,32 @@ def test_splat_float32_matches_reference_outside_the_band(ext, W, H, ns, ng, K, 
         _close("score", ref.score, cpp.score, F32_RTOL)
 
 
+def test_splat_depth_cull_skips_match_reference(ext):
+    """The compiled splat skips tiles, rows and 8-pixel chunks where d_cull hides a Gaussian at
+    every pixel.  A d_cull map made of patches (all culled / depths among the Gaussians' / +inf),
+    with single-pixel holes, must give the reference's outputs and gradients exactly as before."""
+    W, H = 53, 41  # interior tiles and ragged edge tiles
+    gp, gcol, peel = _splat_inputs(W, H, 10, 120, 3, 21, F64)
+    gen = torch.Generator().manual_seed(3)
+    d = gp.depths.detach()
+    lo, hi = float(d.min()), float(d.max())
+    patch = torch.randint(0, 3, ((H + 5) // 6, (W + 4) // 5), generator=gen)  # 5x6-pixel patches
+    patch = patch.repeat_interleave(6, 0).repeat_interleave(5, 1)[:H, :W]
+    mid = lo + (hi - lo) * torch.rand(H, W, generator=gen, dtype=F64)
+    dc = torch.where(patch == 0, torch.full_like(mid, lo - 1.0), torch.where(patch == 1, mid, torch.full_like(mid, float("inf"))))
+    holes = torch.rand(H, W, generator=gen) < 0.03  # lone visible pixels inside culled patches
+    dc = torch.where(holes, torch.full_like(dc, float("inf")), dc)
+    peel.d_cull = dc
+    wts = _splat_weights(H, W, F64, 21)
+    ref, gref = _run_splat(gaussian_splat_reference, gp, gcol, peel, True, True, wts)
+    cpp, gcpp = _run_splat(_cpp_splat(), gp, gcol, peel, True, True, wts)
+    # the pattern must both hide and show Gaussians
+    open_px = ref.weight.detach() > 0
+    assert 0.2 < float(open_px.float().mean()) < 0.9
+    assert bool(open_px[holes & (patch == 0)].any())
+    _compare_splat(ref, cpp, gref, gcpp, F64_RTOL, True, True)
+
+
 def test_splat_public_dispatch_and_permutation_invariance(ext):
     W, H = 27, 22
     gp, gcol, peel = _splat_inputs(W, H, 8, 40, 3, 11, F64)

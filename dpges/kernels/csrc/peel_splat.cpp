@@ -15,7 +15,9 @@
 //    layer remembers its entry, so the backward revisits only the <= K stored layers and adds
 //    their gradients straight into the entry (METHOD.md §5.2 S3').
 //  * Splat: per-Gaussian constants are gathered once into tile order; rows and columns outside
-//    the ellipse alpha >= 1/255 are skipped (a conservative bound; lanes are tested exactly);
+//    the ellipse alpha >= 1/255 are skipped (a conservative bound; lanes are tested exactly),
+//    and so are the tiles, rows and 8-pixel chunks where d_cull hides the Gaussian at every
+//    pixel (about half of the in-ellipse pairs of a trained lego scene lie behind a surfel);
 //    exp is inlined (splat_math.h) so that the lane loops need no library call.
 //  * Per-primitive gradients go to a per-entry buffer, then one deterministic reduction per
 //    primitive sums its entries in tile order.  Results do not depend on the thread count.
@@ -45,6 +47,7 @@ using namespace dpges;
 constexpr int TS = 16;        // tile side (pixels)
 constexpr int TP = TS * TS;   // pixels per tile
 constexpr int CH = 8;         // SIMD chunk: pixels of a tile row per lane loop
+static_assert(TS % CH == 0, "a tile row is a whole number of chunks");
 constexpr int NPG_PEEL = 15;  // per-entry peel gradient: transmat 9, colour 3, normal 3
 constexpr int NPG_SPLAT = 9;  // per-entry splat gradient: mean 2, conic 3, opacity 1, colour 3
 
@@ -470,12 +473,19 @@ std::vector<Tensor> peel_backward(Tensor transmats, Tensor colours, Tensor norma
 /// per tile), plus the per-pixel accumulators of the passes.  Unused layers and out-of-image
 /// pixels get harmless values (SIMD lanes read and discard them): T = 0, D~ = +inf (never
 /// counted by layer_index), d_cull = -inf (the depth test fails).
+///
+/// The depth maxima let a row or an 8-pixel chunk whose pixels all cull the Gaussian (depth >=
+/// d_cull: it lies behind an opaque surfel) be skipped without evaluating its lanes.  Skipped
+/// lanes would only have added zeros, so every output keeps its bits.
 template <typename T>
 struct SplatTile {
     alignas(64) T tr[kMaxLayers + 1][TP];  // T_0..T_K
     alignas(64) T da[kMaxLayers - 1][TP];  // D~_1..D~_{K-1}
     alignas(64) T dc[TP];                  // d_cull
     alignas(64) T acc[9][TP];              // per-pixel sums / upstream gradients (per pass)
+    T dc_chunk[TP / CH];                   // max d_cull over each 8-pixel chunk (p / CH)
+    T dc_row[TS];                          // max d_cull over a tile row
+    T dc_tile;                             // max d_cull over the tile
 };
 
 template <typename T>
@@ -496,25 +506,53 @@ void load_splat_tile(SplatTile<T>& st, const T* trans, const T* dadj, const T* d
             for (int k = 0; k + 1 < K; ++k) st.da[k][p] = dadj[K * pix + k];
             st.dc[p] = dcull[pix];
         }
+    // Maxima that ignore NaN (a NaN d_cull fails the per-pixel test anyway), so the skips are
+    // conservative: a skipped row or chunk has no pixel where depth < d_cull.
+    for (int c = 0; c < TP / CH; ++c) {
+        T m = -inf;
+        for (int j = 0; j < CH; ++j) m = st.dc[c * CH + j] > m ? st.dc[c * CH + j] : m;
+        st.dc_chunk[c] = m;
+    }
+    st.dc_tile = -inf;
+    for (int r = 0; r < TS; ++r) {
+        T m = -inf;
+        for (int c = 0; c < TS / CH; ++c) m = st.dc_chunk[r * (TS / CH) + c] > m ? st.dc_chunk[r * (TS / CH) + c] : m;
+        st.dc_row[r] = m;
+        st.dc_tile = m > st.dc_tile ? m : st.dc_tile;
+    }
 }
 
-/// Per-Gaussian values, precomputed once per call (not per entry), and the entry's box clipped
-/// to the tile.
+/// Per-Gaussian values, precomputed once per call (not per entry) and gathered into tile order,
+/// and the entry's box clipped to the tile.  64 bytes for float: the gather is a visible share
+/// of the pass.
 template <typename T>
 struct GaussEntry {
-    T mx, my, a, b, c, op, c0, c1, c2, d, r;
-    int lo, hi, ylo, yhi;  // inclusive pixel ranges of the box (image-clipped; then tile-clipped)
-    // Row pruning (the exact per-pixel test is unchanged): alpha >= 1/255 needs
-    // q(d) = d^T Q d <= t2 with t2 = 2 ln(255 opacity) when Q is positive definite (then
-    // G <= 1); at row offset dy that is a dx interval around -b dy / a.
+    T mx, my, a, b, c, op, c0, c1, c2, d, r;  // screen mean, conic, opacity, colour, depth, radius
+    // Inclusive pixel ranges of the box (image-clipped; then tile-clipped).  lo > hi: nothing
+    // can contribute (invalid, off-screen, or a PD conic with opacity < 1/255).
+    int lo, hi, ylo, yhi;
+    int32_t rows;  // row py's column range is SplatRows::cols[2 (rows + py)] .. [2 (rows + py) + 1]
+};
+static_assert(sizeof(GaussEntry<float>) == 64, "one cache line per entry");
+
+/// Row pruning of one Gaussian (the exact per-pixel test is unchanged): alpha >= 1/255 needs
+/// q(d) = d^T Q d <= t2 with t2 = 2 ln(255 opacity) when Q is positive definite (then G <= 1);
+/// at row offset dy that is a dx interval around -b dy / a.
+struct EllipseRows {
     bool ellipse;  // Q positive definite: rows/columns can be pruned
-    bool live;     // the box meets the image and (for a PD conic) opacity >= 1/255
     double t2, inv_a;
 };
 
+/// Column range [l, h] (image columns, inclusive; l > h: empty) of every row of a live
+/// Gaussian's box, computed once per call and clipped to each tile by tile_row_cols.
+struct SplatRows {
+    std::vector<int32_t> cols;
+};
+
+/// Fills `ge` and `er` for Gaussian g; false if nothing of it can contribute.
 template <typename T>
-void precompute_gauss(GaussEntry<T>& ge, int64_t g, const T* mn, const T* cn, const T* op, const T* col, const T* dep,
-                      const T* rad, const bool* valid, int W, int H) {
+bool precompute_gauss(GaussEntry<T>& ge, EllipseRows& er, int64_t g, const T* mn, const T* cn, const T* op,
+                      const T* col, const T* dep, const T* rad, const bool* valid, int W, int H) {
     ge.mx = mn[2 * g];
     ge.my = mn[2 * g + 1];
     ge.a = cn[3 * g];
@@ -526,28 +564,81 @@ void precompute_gauss(GaussEntry<T>& ge, int64_t g, const T* mn, const T* cn, co
     ge.c2 = col[3 * g + 2];
     ge.d = dep[g];
     ge.r = rad[g];
-    ge.live = valid[g] && pixel_range(double(ge.mx), double(ge.r), W, ge.lo, ge.hi) &&
-              pixel_range(double(ge.my), double(ge.r), H, ge.ylo, ge.yhi);
+    ge.rows = 0;
+    bool live = valid[g] && pixel_range(double(ge.mx), double(ge.r), W, ge.lo, ge.hi) &&
+                pixel_range(double(ge.my), double(ge.r), H, ge.ylo, ge.yhi);
     const double a = ge.a, b = ge.b, c = ge.c, o = ge.op;
-    ge.ellipse = a > 0 && c > 0 && a * c - b * b > 0;
+    er.ellipse = a > 0 && c > 0 && a * c - b * b > 0;
     // PD conic: G <= 1, so alpha <= opacity; nothing contributes when opacity < 1/255.
-    if (ge.ellipse && !(o * 255.0 >= 1.0 - 1e-6)) ge.live = false;
+    if (er.ellipse && !(o * 255.0 >= 1.0 - 1e-6)) live = false;
     // Slack (relative 1e-3 on t2, plus one pixel on each side of the row interval) keeps the
     // pruning conservative against rounding and the exp approximation.
-    ge.t2 = ge.ellipse ? 2.0 * std::log(std::max(255.0 * o, 1.0)) * (1.0 + 1e-3) + 1e-6 : 0.0;
-    if (!std::isfinite(ge.t2)) ge.ellipse = false;
-    ge.inv_a = ge.ellipse ? 1.0 / a : 0.0;
+    er.t2 = er.ellipse ? 2.0 * std::log(std::max(255.0 * o, 1.0)) * (1.0 + 1e-3) + 1e-6 : 0.0;
+    if (!std::isfinite(er.t2)) er.ellipse = false;
+    er.inv_a = er.ellipse ? 1.0 / a : 0.0;
+    if (!live) ge.lo = 1, ge.hi = 0, ge.ylo = 1, ge.yhi = 0;
+    return live;
+}
+
+/// Column ranges of rows ylo..yhi of a live Gaussian: out[2 k], out[2 k + 1] = [l, h] of row
+/// ylo + k, the box columns narrowed to the ellipse q(d) <= t2 (l > h: the ellipse misses the
+/// row).  Rows are independent, so the loop is one SIMD stream (selects, no branches).
+template <typename T>
+void fill_rows(const GaussEntry<T>& ge, const EllipseRows& er, int32_t* out) {
+    const int n = ge.yhi - ge.ylo + 1;
+    if (!er.ellipse) {
+        for (int k = 0; k < n; ++k) out[2 * k] = ge.lo, out[2 * k + 1] = ge.hi;
+        return;
+    }
+    const double a = ge.a, b = ge.b, c = ge.c, mx = ge.mx, my = ge.my, t2 = er.t2, ia = er.inv_a;
+    const double lo = ge.lo, hi = ge.hi;
+    const int y0 = ge.ylo;
+#pragma omp simd
+    for (int k = 0; k < n; ++k) {
+        const double dy = (double(y0 + k) + 0.5) - my;
+        const double D = b * b * dy * dy - a * (c * dy * dy - t2);  // (b dy)^2 - a (c dy^2 - t2)
+        const bool in = D >= 0;
+        const double sq = std::sqrt(in ? D : 0.0);
+        const double xm = mx - b * dy * ia - 0.5;  // pixel index of the centre
+        const double x0 = std::ceil(xm - sq * ia) - 1.0, x1 = std::floor(xm + sq * ia) + 1.0;
+        const double l = x0 > lo ? (x0 > hi ? hi + 1.0 : x0) : lo;  // in [lo, hi + 1]
+        const double h = x1 < hi ? (x1 < l ? l - 1.0 : x1) : hi;    // in [l - 1, hi]
+        out[2 * k] = in ? int(l) : 1;
+        out[2 * k + 1] = in ? int(h) : 0;
+    }
 }
 
 /// Per-Gaussian values for every tile-list position q (tile-major), so that a tile reads its
-/// Gaussians sequentially instead of gathering them from all over memory (memory ~ entries).
+/// Gaussians sequentially instead of gathering them from all over memory (memory ~ entries;
+/// measured: gathering through the entry lists instead makes the splat 1.2x slower), and the
+/// row table `rows`.
 template <typename T>
 std::vector<GaussEntry<T>> precompute_all(const T* mn, const T* cn, const T* op, const T* col, const T* dep,
                                           const T* rad, const bool* valid, int64_t M, int W, int H,
-                                          const Binning& bin, int nt) {
+                                          const Binning& bin, int nt, SplatRows& rows) {
     std::vector<GaussEntry<T>> pre(static_cast<size_t>(M));
+    std::vector<EllipseRows> ell(static_cast<size_t>(M));
 #pragma omp parallel for schedule(static) num_threads(nt) if (M > kMinParallel)
-    for (int64_t g = 0; g < M; ++g) precompute_gauss(pre[size_t(g)], g, mn, cn, op, col, dep, rad, valid, W, H);
+    for (int64_t g = 0; g < M; ++g)
+        precompute_gauss(pre[size_t(g)], ell[size_t(g)], g, mn, cn, op, col, dep, rad, valid, W, H);
+    // The rows' column ranges: an entry used to solve the ellipse per row in each of the ~3 tiles
+    // a Gaussian meets; the tiles of one row share the answer.
+    int64_t n = 0;
+    for (int64_t g = 0; g < M; ++g) {
+        GaussEntry<T>& ge = pre[size_t(g)];
+        if (ge.lo > ge.hi) continue;
+        ge.rows = int32_t(n - ge.ylo);
+        n += int64_t(ge.yhi - ge.ylo + 1);
+        TORCH_CHECK(n < (int64_t(1) << 30), "gaussian_splat: the Gaussians' screen boxes cover more than 2^30 rows "
+                    "in all; render at a lower resolution or with fewer Gaussians");
+    }
+    rows.cols.resize(size_t(2 * n));
+    int32_t* rc = rows.cols.data();
+#pragma omp parallel for schedule(static) num_threads(nt) if (M > kMinParallel)
+    for (int64_t g = 0; g < M; ++g) {
+        const GaussEntry<T>& ge = pre[size_t(g)];
+        if (ge.lo <= ge.hi) fill_rows(ge, ell[size_t(g)], rc + 2 * (int64_t(ge.rows) + ge.ylo));
+    }
     const int64_t E = bin.tile_ent.numel();
     const int32_t* te = bin.tile_ent.data_ptr<int32_t>();
     const int32_t* epr = bin.ent_prim.data_ptr<int32_t>();
@@ -557,10 +648,11 @@ std::vector<GaussEntry<T>> precompute_all(const T* mn, const T* cn, const T* op,
     return by_q;
 }
 
-/// The entry of Gaussian `src` in tile [X0, X1] x [Y0, Y1]: false if nothing can contribute.
+/// The entry of Gaussian `src` in tile [X0, X1] x [Y0, Y1]: false if nothing can contribute
+/// (also when it lies behind d_cull at every pixel of the tile: dc_max is the tile's maximum).
 template <typename T>
-inline bool load_gauss(GaussEntry<T>& ge, const GaussEntry<T>& src, int X0, int Y0, int X1, int Y1) {
-    if (!src.live) return false;
+inline bool load_gauss(GaussEntry<T>& ge, const GaussEntry<T>& src, int X0, int Y0, int X1, int Y1, T dc_max) {
+    if (!(src.d < dc_max)) return false;
     ge = src;
     ge.lo = std::max(ge.lo, X0);
     ge.hi = std::min(ge.hi, X1);
@@ -569,27 +661,28 @@ inline bool load_gauss(GaussEntry<T>& ge, const GaussEntry<T>& src, int X0, int 
     return ge.lo <= ge.hi && ge.ylo <= ge.yhi;
 }
 
-/// Column range [l, h] (tile-local, inclusive) of row py that can hold contributions of `ge`:
-/// the box columns, narrowed to the ellipse q(d) <= t2 at this row.  False if the row is empty.
+/// Tile-local column range [l, h] of row py of entry `ge` (clipped to the tile [X0, X1]) from
+/// the row table (the box columns narrowed to the ellipse, then to the tile).  False if empty.
 template <typename T>
-inline bool row_range(const GaussEntry<T>& ge, int py, int X0, int& l, int& h) {
-    l = ge.lo;
-    h = ge.hi;
-    if (ge.ellipse) {
-        const double dy = (double(py) + 0.5) - double(ge.my);
-        const double a = ge.a, b = ge.b, c = ge.c;
-        const double D = b * b * dy * dy - a * (c * dy * dy - ge.t2);  // (b dy)^2 - a (c dy^2 - t2)
-        if (!(D >= 0)) return false;
-        const double sq = std::sqrt(D);
-        const double xm = double(ge.mx) - b * dy * ge.inv_a - 0.5;  // pixel index of the centre
-        const double x0 = std::ceil(xm - sq * ge.inv_a) - 1.0, x1 = std::floor(xm + sq * ge.inv_a) + 1.0;
-        if (x0 > double(l)) l = x0 > double(h) ? h + 1 : int(x0);
-        if (x1 < double(h)) h = x1 < double(l) ? l - 1 : int(x1);
-        if (l > h) return false;
+inline bool tile_row_cols(const GaussEntry<T>& ge, const int32_t* rc, int py, int X0, int& l, int& h) {
+    const int32_t* lh = rc + 2 * (int64_t(ge.rows) + py);
+    l = std::max(int(lh[0]), ge.lo) - X0;
+    h = std::min(int(lh[1]), ge.hi) - X0;
+    return l <= h;
+}
+
+/// Prefetches the row-table entries of tile-list position q + 4: the table is in Gaussian
+/// order and the entries in tile order, so each entry's first row lookup would otherwise wait on
+/// memory (measured: a fifth of the backward).
+template <typename T>
+inline void prefetch_rows(const std::vector<GaussEntry<T>>& pre, int64_t q, int64_t qend, const int32_t* rc, int Y0) {
+#if defined(__GNUC__)
+    constexpr int64_t kAhead = 4;
+    if (q + kAhead < qend) {
+        const GaussEntry<T>& n = pre[size_t(q + kAhead)];
+        if (n.lo <= n.hi) __builtin_prefetch(rc + 2 * (int64_t(n.rows) + std::max(Y0, n.ylo)));
     }
-    l -= X0;
-    h -= X0;
-    return true;
+#endif
 }
 
 // One SIMD lane of the splat passes: tile-local pixel p = base + j of an 8-pixel chunk of a
@@ -609,14 +702,18 @@ inline bool row_range(const GaussEntry<T>& ge, int py, int X0, int& l, int& h) {
     const bool ok = (lx_ >= l) & (lx_ <= h) & (std::abs(dx) <= (g).r) & (alpha >= thr) &           \
                     ((g).d < st.dc[p])
 
-// Rows of the entry's box with |dy| <= r and a non-empty column range [l, h], and the 8-pixel
-// chunks c0 of the tile row that meet it (the body of the macro is the chunk; py, dy, l, h,
-// base and c0 are in scope).
+// Rows of the entry's box with |dy| <= r, a non-empty column range [l, h] and some pixel that
+// does not cull the Gaussian, and the 8-pixel chunks c0 of the tile row that meet [l, h] and
+// hold such a pixel (the body of the macro is the chunk; py, dy, l, h, base and c0 are in scope;
+// st and the row table rc must be).
 #define SPLAT_FOR_CHUNKS(g)                                                                         \
     for (int py = (g).ylo, l = 0, h = -1; py <= (g).yhi; ++py)                                      \
-        if (const T dy = (T(py) + T(0.5)) - (g).my; !(std::abs(dy) <= (g).r) || !row_range((g), py, X0, l, h)) { \
+        if (const T dy = (T(py) + T(0.5)) - (g).my; !((g).d < st.dc_row[py - Y0]) ||                \
+            !(std::abs(dy) <= (g).r) || !tile_row_cols((g), rc, py, X0, l, h)) {                     \
         } else                                                                                      \
-            for (int c0 = (l / CH) * CH, base = (py - Y0) * TS; c0 <= h; c0 += CH)
+            for (int c0 = (l / CH) * CH, base = (py - Y0) * TS; c0 <= h; c0 += CH)                              \
+                if (!((g).d < st.dc_chunk[(base + c0) / CH])) {                                            \
+                } else
 
 template <typename T>
 void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tensor& opac, const Tensor& colours,
@@ -636,7 +733,9 @@ void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tenso
     const int64_t ntiles = bin.tile_ptr.numel() - 1;
     std::vector<T> part_score(want_score ? size_t(E) : 0);
     const int nt = num_threads();
-    const std::vector<GaussEntry<T>> pre = precompute_all(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt);
+    SplatRows rows;
+    const std::vector<GaussEntry<T>> pre = precompute_all(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt, rows);
+    const int32_t* rc = rows.cols.data();
 
 #pragma omp parallel num_threads(nt) if (ntiles > 1)
     {
@@ -656,8 +755,9 @@ void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tenso
             const T thr = T(kMinAlpha);
             load_splat_tile(st, tr, da, dc, K, W, X0, Y0, X1, Y1);
             for (int64_t q = tp[t]; q < tp[t + 1]; ++q) {
+                prefetch_rows(pre, q, tp[t + 1], rc, Y0);
                 GaussEntry<T> g;
-                if (!load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1)) continue;
+                if (!load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) continue;
                 SPLAT_FOR_CHUNKS(g) {
 #pragma omp simd
                     for (int j = 0; j < CH; ++j) {
@@ -683,9 +783,10 @@ void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tenso
             // Contribution score: max over pixels of max_ch|c| alpha t_s / (1 + W_G).
             for (int i = 0; i < TP; ++i) aw[i] = T(1) + aw[i];
             for (int64_t q = tp[t]; q < tp[t + 1]; ++q) {
+                prefetch_rows(pre, q, tp[t + 1], rc, Y0);
                 GaussEntry<T> g;
                 T best = T(0);
-                if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1)) {
+                if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) {
                     const T cm = std::max(std::abs(g.c0), std::max(std::abs(g.c1), std::abs(g.c2)));
                     SPLAT_FOR_CHUNKS(g) {
                         T bm = T(0);
@@ -730,7 +831,9 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
     const int64_t ntiles = bin.tile_ptr.numel() - 1;
     std::vector<T> part(size_t(E) * NPG_SPLAT);
     const int nt = num_threads();
-    const std::vector<GaussEntry<T>> pre = precompute_all(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt);
+    SplatRows rows;
+    const std::vector<GaussEntry<T>> pre = precompute_all(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt, rows);
+    const int32_t* rc = rows.cols.data();
 
 #pragma omp parallel num_threads(nt) if (ntiles > 1)
     {
@@ -764,13 +867,14 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
                     if (gW) gw[p] = gW[pix];
                 }
             for (int64_t q = tp[t]; q < tp[t + 1]; ++q) {
+                prefetch_rows(pre, q, tp[t + 1], rc, Y0);
                 GaussEntry<T> g;
                 // Per-lane partial sums over the entry, reduced once at the end (a horizontal
                 // reduction per chunk would cost more than the lane maths).
                 alignas(64) T acc[NPG_SPLAT][CH];
                 for (int k = 0; k < NPG_SPLAT; ++k)
                     for (int j = 0; j < CH; ++j) acc[k][j] = T(0);
-                if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1)) {
+                if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) {
                     SPLAT_FOR_CHUNKS(g) {
 #pragma omp simd
                         for (int j = 0; j < CH; ++j) {
