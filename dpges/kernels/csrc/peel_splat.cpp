@@ -874,8 +874,10 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
                 alignas(64) T acc[NPG_SPLAT][CH];
                 for (int k = 0; k < NPG_SPLAT; ++k)
                     for (int j = 0; j < CH; ++j) acc[k][j] = T(0);
+                bool hit = false;  // some chunk was evaluated
                 if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) {
                     SPLAT_FOR_CHUNKS(g) {
+                        hit = true;
 #pragma omp simd
                         for (int j = 0; j < CH; ++j) {
                             SPLAT_LANE(g, j);
@@ -899,6 +901,9 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
                         }
                     }
                 }
+                // part starts zeroed: an entry without evaluated lanes (its ellipse misses the tile
+                // or d_cull hides it there) skips its 9 reductions.
+                if (!hit) continue;
                 T* dst = part.data() + size_t(te[q]) * NPG_SPLAT;
                 for (int k = 0; k < NPG_SPLAT; ++k) dst[k] = lane_sum<T, CH>(acc[k]);
             }
