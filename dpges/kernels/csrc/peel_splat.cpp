@@ -893,11 +893,17 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
                             acc[6][j] += ok ? d_c0 : T(0);
                             acc[7][j] += ok ? d_c1 : T(0);
                             acc[8][j] += ok ? d_c2 : T(0);
+                            // Load, add, store every lane: written as `q[p] += m == k ? dT : 0`, gcc
+                            // emits AVX-512 masked stores, which the next entry's loads of the same
+                            // pixels cannot forward from (measured: the backward 1.15x slower).
                             const T dT = ok ? d_t : T(0);
-                            q0[p] += m == 0 ? dT : T(0);
-                            q1[p] += m == 1 ? dT : T(0);
-                            q2[p] += m == 2 ? dT : T(0);
-                            q3[p] += m == 3 ? dT : T(0);
+                            const T e0 = m == 0 ? dT : T(0), e1 = m == 1 ? dT : T(0), e2 = m == 2 ? dT : T(0),
+                                    e3 = m == 3 ? dT : T(0);
+                            const T v0 = q0[p], v1 = q1[p], v2 = q2[p], v3 = q3[p];
+                            q0[p] = v0 + e0;
+                            q1[p] = v1 + e1;
+                            q2[p] = v2 + e2;
+                            q3[p] = v3 + e3;
                         }
                     }
                 }
