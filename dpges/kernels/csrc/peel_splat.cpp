@@ -709,10 +709,10 @@ inline void prefetch_rows(const std::vector<GaussEntry<T>>& pre, int64_t q, int6
 #define SPLAT_FOR_CHUNKS(g)                                                                         \
     for (int py = (g).ylo, l = 0, h = -1; py <= (g).yhi; ++py)                                      \
         if (const T dy = (T(py) + T(0.5)) - (g).my; !((g).d < st.dc_row[py - Y0]) ||                \
-            !(std::abs(dy) <= (g).r) || !tile_row_cols((g), rc, py, X0, l, h)) {                     \
+            !(std::abs(dy) <= (g).r) || !tile_row_cols((g), rc, py, X0, l, h)) {                    \
         } else                                                                                      \
-            for (int c0 = (l / CH) * CH, base = (py - Y0) * TS; c0 <= h; c0 += CH)                              \
-                if (!((g).d < st.dc_chunk[(base + c0) / CH])) {                                            \
+            for (int c0 = (l / CH) * CH, base = (py - Y0) * TS; c0 <= h; c0 += CH)                  \
+                if (!((g).d < st.dc_chunk[(base + c0) / CH])) {                                     \
                 } else
 
 template <typename T>
