@@ -39,7 +39,8 @@ using dpges::r2::kGN;
 // Flush denormals to zero (FTZ + DAZ) while a tile is processed, restoring the caller's mode
 // after.  Lanes outside a primitive's disc carry tiny values (exp_fast stops at 1.6e-38, and
 // products of it go lower) that are discarded by selects but would otherwise run through the
-// slow denormal path (measured 2.5x on the backward, with libm's exp).  Only values below ~1e-38 (float) / 1e-308 (double) are affected.
+// slow denormal path (measured 2.5x on the backward, with libm's exp).  Only values below
+// ~1e-38 (float) / 1e-308 (double) are affected.
 struct FlushDenormals {
 #if defined(__SSE__)
   unsigned int saved;

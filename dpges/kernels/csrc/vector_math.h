@@ -56,17 +56,11 @@ namespace dpges {
 /// loop that calls nearbyint scalar; adding and subtracting 1.5 * 2^23 (2^52) rounds the same
 /// way in the default rounding mode.  Those targets have no FMA either, so the add cannot be
 /// contracted with a product before it: both spellings give the same result.
-DPGES_HD float round_even(float t) {
+template <typename T>
+DPGES_HD T round_even(T t) {
 #if defined(__x86_64__) && !defined(__SSE4_1__) && !defined(__CUDACC__)
-    return (t + 12582912.0f) - 12582912.0f;
-#else
-    return std::nearbyint(t);
-#endif
-}
-
-DPGES_HD double round_even(double t) {
-#if defined(__x86_64__) && !defined(__SSE4_1__) && !defined(__CUDACC__)
-    return (t + 6755399441055744.0) - 6755399441055744.0;
+    constexpr T magic = sizeof(T) == 4 ? T(12582912.0f) : T(6755399441055744.0);  // 1.5 * 2^23, 1.5 * 2^52
+    return (t + magic) - magic;
 #else
     return std::nearbyint(t);
 #endif
