@@ -236,3 +236,48 @@ def test_cli_end_to_end(inputs, tmp_path, capsys):
     assert f"wrote {out}" in capsys.readouterr().out
     assert main(["bench", "report", str(tmp_path / "x.html"), "--quality", str(tmp_path / "nope")]) == 2
     assert "--quality" in capsys.readouterr().err
+
+
+def test_camera_elevations_recover_known_rings():
+    from dpges.data.camera import Camera
+    from dpges.render.offline import camera_elevations
+
+    target = np.array([0.3, -0.2, 0.5])
+    cams, want = [], []
+    for elev in (5.0, 30.0, 60.0):  # full rings, so the cameras' mean up is the world's z
+        for k in range(12):
+            a, e = 2 * np.pi * k / 12, np.radians(elev)
+            eye = target + 4.0 * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+            cams.append(Camera.look_at(eye, target, [0, 0, 1], 50.0, 50.0, 16.0, 16.0, 32, 32))
+            want.append(elev)
+    np.testing.assert_allclose(camera_elevations(cams), want, atol=1e-6)
+
+
+def test_elevation_gaps_bin_by_elevation():
+    from dpges.bench.report import elevation_gaps
+
+    elev = {f"v{k}": float(k) for k in range(6)}
+    ref = {f"v{k}": 20.0 for k in range(6)}
+    other = {f"v{k}": 20.0 + (3.0 if k < 2 else 0.0) + (k == 5) for k in range(6)}
+    assert elevation_gaps(ref, other, elev) == [(0.0, 1.0, 2, 3.0), (2.0, 3.0, 2, 0.0), (4.0, 5.0, 2, 0.5)]
+    assert elevation_gaps(ref, {"v0": 21.0}, elev) == [(0.0, 0.0, 1, 1.0)]  # one common view: one bin
+
+
+def test_page_has_the_per_view_elevation_section(inputs, tmp_path, monkeypatch):
+    import dpges.bench.report as report
+
+    quality, popping = inputs
+    out = tmp_path / "r.html"
+    # the fixture's dataset is gone: without cameras the section is a note
+    assert run_report(ReportConfig(out=out, quality=quality, popping=popping, views=0)) == 0
+    assert "no camera elevations (no run folder with a config.json)" in out.read_text(encoding="utf-8")
+    monkeypatch.setattr(report, "_test_elevations", lambda table, table_dir: ({"r_0": 10.0, "r_1": 40.0}, None))
+    assert run_report(ReportConfig(out=out, quality=quality, popping=popping, views=0)) == 0
+    page = out.read_text(encoding="utf-8")
+    sec = page[page.index("Per-view differences by camera elevation"):page.index("Test views")]
+    assert "10..10 deg (1 views)" in sec and "40..40 deg (1 views)" in sec
+    # seed means per view: full 20.1 / 21.1, ges 18.05 / 19.05, layers2 20.1 / 21.1
+    assert '<td class="name">ges</td><td>-2.05</td><td>-2.05</td>' in sec
+    assert '<td class="name">layers2</td><td>+0.00</td><td>+0.00</td>' in sec
+    assert "no-ls" not in sec  # failed everywhere: no points
+    assert len(_imgs(sec)) == 1

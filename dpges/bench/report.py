@@ -12,7 +12,10 @@ mailed or attached as it is.  Per dataset:
    the primitive counts against the iteration, one panel column per stage (iterations restart per
    stage in the log; a resumed stage keeps the last record of an iteration);
 3. bars: training minutes per stage (stacked; a reused stage hatched), storage, FPS at 1080p;
-4. image comparisons on the first ``--views`` test views of seed 0: ground truth, each variant's
+4. per-view PSNR differences to the reference against the camera's elevation (scatter, and the
+   mean difference in three equal-count elevation bins), from the seeds' per-view metrics and the
+   test cameras of the dataset the runs name (a moved dataset is a note);
+5. image comparisons on the first ``--views`` test views of seed 0: ground truth, each variant's
    render and error map, each with a nearest-neighbour zoom of the same crop, centred on the pixel
    where the reference variant's error is largest;
 
@@ -678,6 +681,103 @@ def _images_html(table: dict, table_dir: Path, cfg: ReportConfig, notes: _Notes)
     return "".join(out)
 
 
+def _view_psnr_by_seed(table: dict, table_dir: Path, variant: str) -> dict[str, float]:
+    """View stem -> PSNR averaged over the variant's evaluated seeds (views every seed has)."""
+    per_seed = []
+    for row in table.get("runs", {}).get(variant, []):
+        if "error" not in row:
+            got = _per_view_psnr(_run_dir(row, table_dir))
+            if got:
+                per_seed.append(got)
+    if not per_seed:
+        return {}
+    common = set(per_seed[0]).intersection(*per_seed[1:])
+    return {n: sum(d[n] for d in per_seed) / len(per_seed) for n in common}
+
+
+def _test_elevations(table: dict, table_dir: Path) -> tuple[dict[str, float], str | None]:
+    """(view stem -> camera elevation in degrees, why not) from the dataset the runs trained on:
+    the reference run's config.json names it and how it was read."""
+    from dpges.data.dataset import load_dataset
+    from dpges.data.reader_options import reader_options
+    from dpges.render.offline import camera_elevations
+
+    run = None
+    for v in [table["reference"]] + list(table["variants"]):
+        run = next((r for r in (_run_dir(row, table_dir) for row in table.get("runs", {}).get(v, [])
+                                if "error" not in row) if r is not None and (r / "config.json").is_file()), None)
+        if run is not None:
+            break
+    if run is None:
+        return {}, "no run folder with a config.json"
+    try:
+        cfg = json.loads((run / "config.json").read_text())
+        data = load_dataset(cfg["data"], num_random_points=0, **reader_options(cfg))
+    except Exception as exc:  # a moved dataset must not stop the report
+        return {}, f"cannot read the dataset of {run} ({type(exc).__name__}: {exc})"
+    if len(data.test) < 3:
+        return {}, f"{len(data.test)} test view(s)"
+    elev = camera_elevations([v.camera for v in data.test])
+    return {Path(v.name).stem: float(e) for v, e in zip(data.test, elev)}, None
+
+
+def elevation_gaps(ref: dict[str, float], other: dict[str, float], elev: dict[str, float],
+                   n_bins: int = 3) -> list[tuple[float, float, int, float]]:
+    """Mean per-view PSNR difference ``other - ref`` in ``n_bins`` (at most one per view) equal-count
+    bins of camera elevation: [(lowest, highest elevation, views, mean difference)], low to high."""
+    names = sorted((n for n in ref if n in other and n in elev), key=lambda n: elev[n])
+    n_bins = min(n_bins, len(names))
+    out = []
+    for b in range(n_bins):
+        part = names[b * len(names) // n_bins:(b + 1) * len(names) // n_bins]
+        d = [other[n] - ref[n] for n in part]
+        out.append((elev[part[0]], elev[part[-1]], len(part), sum(d) / len(d)))
+    return out
+
+
+def _elevation_html(table: dict, table_dir: Path, notes: _Notes) -> str:
+    ref = table["reference"]
+    psnr = {v: _view_psnr_by_seed(table, table_dir, v) for v in table["variants"]}
+    if not psnr.get(ref):
+        notes.add(f"{ref}: no per-view PSNR (eval/metrics.json): no per-view comparison")
+        return ""
+    others = [v for v in table["variants"] if v != ref and psnr.get(v)]
+    if not others:
+        return ""
+    elev, why = _test_elevations(table, table_dir)
+    if not elev:
+        notes.add(f"no camera elevations ({why}): no per-view comparison")
+        return ""
+    colours = _colours(list(table["variants"]))
+    fig = _new_figure(7.5, 3.6)
+    ax = fig.add_subplot(1, 1, 1)
+    rows = []
+    for v in others:
+        names = [n for n in psnr[ref] if n in psnr[v] and n in elev]
+        ax.scatter([elev[n] for n in names], [psnr[v][n] - psnr[ref][n] for n in names], s=9, alpha=0.7,
+                   color=colours[v], label=v)
+        gaps = elevation_gaps(psnr[ref], psnr[v], elev)
+        rows.append((v, gaps))
+    ax.axhline(0.0, color="#444", lw=0.8)
+    ax.set_xlabel("camera elevation above the scene's horizon (deg)")
+    ax.set_ylabel(f"PSNR - {ref} (dB), per view")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    bins = next((g for _, g in rows if g), None)
+    if bins is None:
+        notes.add("no test view has a PSNR in both the reference and another variant and a camera: no per-view comparison")
+        return ""
+    head = "".join(f"<th>{lo:.0f}..{hi:.0f} deg ({n} views)</th>" for lo, hi, n, _ in bins)
+    body = "".join(f'<tr><td class="name">{_e(v)}</td>' + "".join(f"<td>{g:+.2f}</td>" for *_, g in gaps) + "</tr>"
+                   for v, gaps in rows if len(gaps) == len(bins))
+    return (f'<p class="small">Each point is one test view: its PSNR (mean over the variant\'s evaluated seeds) '
+            f"minus the {_e(ref)} model's, against the camera's elevation (the angle above the plane normal to the "
+            f"cameras' mean up, around the point they look at). A gap that follows the elevation points at "
+            f"what grazing views change (e.g. surfels seen edge-on); a flat gap at the representation or the "
+            f"budget.</p>{_img(_png(fig), 'per-view PSNR difference by camera elevation', 'plot')}"
+            f'<table><tr><th class="name">mean PSNR - {_e(ref)} (dB)</th>{head}</tr>{body}</table>')
+
+
 # --------------------------------------------------------------------------------------------- 5. popping
 
 def _model_label(path: str) -> str:
@@ -795,6 +895,9 @@ def _dataset_html(table_path: Path, cfg: ReportConfig, page_notes: list[str]) ->
                                                     "the training curves"), n2))
     n3 = _Notes(page_notes)
     parts.append(_section("Training time, storage, speed", _guard(lambda: _bars_html(table, n3), n3, "the bars"), n3))
+    n5 = _Notes(page_notes)
+    parts.append(_section("Per-view differences by camera elevation",
+                          _guard(lambda: _elevation_html(table, table_dir, n5), n5, "the per-view comparison"), n5))
     n4 = _Notes(page_notes)
     parts.append(_section("Test views", _guard(lambda: _images_html(table, table_dir, cfg, n4), n4,
                                                "the image comparison"), n4))

@@ -44,21 +44,36 @@ def render_view(params: tuple[SurfelParams, GaussianParams], camera, options: Re
                         camera.height, bg, options)
 
 
+def look_at_point(cameras: list) -> np.ndarray:
+    """(3,) the point closest to all the cameras' optical axes (least squares): what they look at."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for cam in cameras:
+        d = np.asarray(cam.R)[2]  # camera +z in world coordinates
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ np.asarray(cam.center)
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def camera_elevations(cameras: list) -> np.ndarray:
+    """(N,) each camera's elevation in degrees above the scene's horizon: the angle between
+    (centre - look_at_point) and the plane normal to the cameras' mean up (``mean_up``)."""
+    from .model import mean_up
+
+    rel = np.stack([np.asarray(c.center) for c in cameras]) - look_at_point(cameras)
+    up = mean_up(cameras)
+    s = (rel @ up) / np.maximum(np.linalg.norm(rel, axis=1), 1e-12)
+    return np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
+
+
 def orbit_cameras(cameras: list, n: int) -> list:
     """``n`` cameras on a circle around the point the reference cameras look at, at their mean
     distance and elevation, keeping their intrinsics (a smooth path for videos and popping tests)."""
     from dpges.data.camera import Camera
 
     centres = np.stack([c.center for c in cameras])
-    fwd = np.stack([c.R[2] for c in cameras])  # camera +z in world coordinates
-    # the point closest to all optical axes (least squares)
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
-    for c, d in zip(centres, fwd):
-        P = np.eye(3) - np.outer(d, d)
-        A += P
-        b += P @ c
-    target = np.linalg.lstsq(A, b, rcond=None)[0]
+    target = look_at_point(cameras)
     from .model import mean_up
 
     up = mean_up(cameras)
