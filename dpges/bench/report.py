@@ -721,11 +721,16 @@ def _test_elevations(table: dict, table_dir: Path) -> tuple[dict[str, float], st
     return {Path(v.name).stem: float(e) for v, e in zip(data.test, elev)}, None
 
 
+def _common_views(ref: dict[str, float], other: dict[str, float], elev: dict[str, float]) -> list[str]:
+    """The views with a PSNR in both and a camera, from the lowest camera to the highest."""
+    return sorted((n for n in ref if n in other and n in elev), key=lambda n: elev[n])
+
+
 def elevation_gaps(ref: dict[str, float], other: dict[str, float], elev: dict[str, float],
                    n_bins: int = 3) -> list[tuple[float, float, int, float]]:
     """Mean per-view PSNR difference ``other - ref`` in ``n_bins`` (at most one per view) equal-count
     bins of camera elevation: [(lowest, highest elevation, views, mean difference)], low to high."""
-    names = sorted((n for n in ref if n in other and n in elev), key=lambda n: elev[n])
+    names = _common_views(ref, other, elev)
     n_bins = min(n_bins, len(names))
     out = []
     for b in range(n_bins):
@@ -753,7 +758,7 @@ def _elevation_html(table: dict, table_dir: Path, notes: _Notes) -> str:
     ax = fig.add_subplot(1, 1, 1)
     rows = []
     for v in others:
-        names = [n for n in psnr[ref] if n in psnr[v] and n in elev]
+        names = _common_views(psnr[ref], psnr[v], elev)
         ax.scatter([elev[n] for n in names], [psnr[v][n] - psnr[ref][n] for n in names], s=9, alpha=0.7,
                    color=colours[v], label=v)
         gaps = elevation_gaps(psnr[ref], psnr[v], elev)
@@ -895,12 +900,12 @@ def _dataset_html(table_path: Path, cfg: ReportConfig, page_notes: list[str]) ->
                                                     "the training curves"), n2))
     n3 = _Notes(page_notes)
     parts.append(_section("Training time, storage, speed", _guard(lambda: _bars_html(table, n3), n3, "the bars"), n3))
-    n5 = _Notes(page_notes)
-    parts.append(_section("Per-view differences by camera elevation",
-                          _guard(lambda: _elevation_html(table, table_dir, n5), n5, "the per-view comparison"), n5))
     n4 = _Notes(page_notes)
-    parts.append(_section("Test views", _guard(lambda: _images_html(table, table_dir, cfg, n4), n4,
-                                               "the image comparison"), n4))
+    parts.append(_section("Per-view differences by camera elevation",
+                          _guard(lambda: _elevation_html(table, table_dir, n4), n4, "the per-view comparison"), n4))
+    n5 = _Notes(page_notes)
+    parts.append(_section("Test views", _guard(lambda: _images_html(table, table_dir, cfg, n5), n5,
+                                               "the image comparison"), n5))
     return f"ds-{_slug(name)}", "".join(parts)
 
 
