@@ -6,7 +6,7 @@ import pytest
 
 
 def pytest_sessionstart(session):
-    """On a fresh machine the five C++ kernels compile side by side in the background while
+    """On a fresh machine the C++ kernels compile side by side in the background while
     the first tests run, instead of one after another at first use."""
     from dpges.kernels._build import prebuild
 

@@ -17,9 +17,9 @@ def _join_running_builds():
 
 
 def test_extension_table_is_what_the_ops_load():
-    from dpges.kernels import _colour_cpp, _projection_cpp, peel, raster2dgs, raster3dgs
+    from dpges.kernels import _colour_cpp, _image_loss_cpp, _projection_cpp, peel, raster2dgs, raster3dgs
 
-    used = [_colour_cpp.EXT, _projection_cpp.EXT, peel.EXT, raster2dgs._EXT, raster3dgs._EXT]
+    used = [_colour_cpp.EXT, _projection_cpp.EXT, peel.EXT, raster2dgs._EXT, raster3dgs._EXT, _image_loss_cpp.EXT]
     assert sorted((n, tuple(s)) for n, s in used) == sorted((n, tuple(s)) for n, s in _build.EXTENSIONS.items())
     assert all((_build.CSRC / s).is_file() for srcs in _build.EXTENSIONS.values() for s in srcs)
 

@@ -59,6 +59,7 @@ EXTENSIONS: dict[str, list[str]] = {
     "dpges_raster2dgs": ["raster2dgs.cpp"],
     "dpges_raster3dgs": ["raster3dgs.cpp"],
     "dpges_peel_splat": ["peel_splat.cpp"],
+    "dpges_image_loss": ["image_loss.cpp"],
 }
 
 

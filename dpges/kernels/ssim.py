@@ -17,6 +17,10 @@ the input), one window per channel (``groups = channels``), no clamping of the
 variances, and the mean over every pixel and channel (border windows included).
 NaNs and infinities in the inputs propagate into the result (no check here, because a
 check would force a device synchronisation in every training step).
+
+:func:`l1_ssim` gives the training loss's two image terms, mean |x − y| and mean SSIM, in one
+call: compiled (``csrc/image_loss.cpp``, forward and gradient in one pass) on CPU tensors in the
+dpges layout, this module's reference otherwise.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["ssim", "ssim_map", "gaussian_window"]
+from ._build import resolve_backend
+
+__all__ = ["ssim", "ssim_map", "gaussian_window", "l1_ssim"]
 
 C1 = 0.01**2
 C2 = 0.03**2
@@ -134,3 +140,37 @@ def ssim(img: Tensor, gt: Tensor, window_size: int = 11, sigma: float = 1.5) -> 
     3DGS loss computes it; evaluation averages per view (see ``dpges.eval.metrics``).
     """
     return ssim_map(img, gt, window_size, sigma).mean()
+
+
+def l1_ssim(img: Tensor, gt: Tensor, window_size: int = 11, sigma: float = 1.5,
+            backend: str = "auto") -> tuple[Tensor, Tensor]:
+    """``(mean |img − gt|, mean SSIM)`` as 0-dim tensors: the two image terms of the training loss.
+
+    Args:
+        img: (H, W, 3) rendered image (the dpges layout), float.
+        gt: ground truth of the same shape and dtype.
+        window_size, sigma: SSIM's Gaussian window (3DGS: 11, 1.5).
+        backend: auto | cpp | torch (``dpges.kernels._build.resolve_backend``).  The compiled op
+            differentiates in ``img`` only; a ``gt`` that requires grad, another layout or another
+            device uses the reference (``backend="cpp"`` then raises).
+
+    The compiled op's means are sums in double, so its values differ from the reference in the
+    last float32 bits (tests/test_image_loss_cpp.py bounds the difference).
+    """
+    if img.shape != gt.shape:
+        raise ValueError(f"l1_ssim: img and gt shapes differ: {tuple(img.shape)} vs {tuple(gt.shape)}")
+    fits = (img.dim() == 3 and img.shape[-1] == 3 and img.is_floating_point() and gt.dtype == img.dtype
+            and not gt.requires_grad)
+    if backend == "cpp" and not fits:
+        raise ValueError("l1_ssim: the compiled op takes (H, W, 3) float images of one dtype and no gradient "
+                         "in gt; use backend='torch' or 'auto'")
+    if fits:
+        from ._image_loss_cpp import EXT, l1_ssim_cpp
+
+        kind, ext = resolve_backend(backend, img, gt, ext=EXT)
+        if kind == "cpp":
+            g = window_1d(window_size, sigma).to(dtype=img.dtype)
+            return l1_ssim_cpp(ext, img, gt, g)
+    elif backend not in ("auto", "torch"):
+        raise ValueError(f"backend must be 'auto', 'cpp' or 'torch', got {backend!r}")
+    return (img - gt).abs().mean(), ssim(img, gt, window_size, sigma)

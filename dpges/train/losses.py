@@ -15,19 +15,20 @@ from __future__ import annotations
 import torch
 
 from dpges.kernels.geometry import depth_to_normal
-from dpges.kernels.ssim import ssim
+from dpges.kernels.ssim import l1_ssim
 
 
 def l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).abs().mean()
 
 
-def rgb_loss(render: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2) -> torch.Tensor:
-    """(1 − λ) L1 + λ (1 − SSIM); images (H,W,3)."""
-    loss = (1.0 - lambda_dssim) * l1(render, gt)
-    if lambda_dssim > 0:
-        loss = loss + lambda_dssim * (1.0 - ssim(render, gt))
-    return loss
+def rgb_loss(render: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2, backend: str = "auto") -> torch.Tensor:
+    """(1 − λ) L1 + λ (1 − SSIM); images (H,W,3).  Both terms come from one compiled op on CPU
+    (``dpges.kernels.ssim.l1_ssim``; ``backend="torch"``: the reference ops)."""
+    if lambda_dssim <= 0:
+        return l1(render, gt)
+    l1_term, ssim_term = l1_ssim(render, gt, backend=backend)
+    return (1.0 - lambda_dssim) * l1_term + lambda_dssim * (1.0 - ssim_term)
 
 
 def surfel_scale_loss(log_scales: torch.Tensor) -> torch.Tensor:

@@ -22,6 +22,10 @@ class ParamStore:
         lrs: ``name -> learning rate``; a name absent here is stored but not optimised
             (e.g. a surfel's depth margin ``eps``, which follows a schedule, not gradients).
         eps: Adam epsilon (1e-15 as 3DGS/GES).
+
+    The step is torch's fused Adam (``fused=True``: one kernel per tensor instead of ~8 elementwise
+    ops, 2-4x faster on CPU at these sizes; the same update rule, rounding differs from the
+    unfused one by ~1e-7 relative).  Fused Adam keeps each ``step`` counter on its parameter's device.
     """
 
     def __init__(self, params: dict[str, torch.Tensor], lrs: dict[str, float], eps: float = 1e-15):
@@ -33,7 +37,7 @@ class ParamStore:
                 leaf.requires_grad_(True)
                 groups.append({"params": [leaf], "lr": float(lrs[name]), "name": name})
             self.tensors[name] = leaf
-        self.optimizer = torch.optim.Adam(groups, lr=0.0, eps=eps) if groups else None
+        self.optimizer = torch.optim.Adam(groups, lr=0.0, eps=eps, fused=True) if groups else None
 
     # -- access -----------------------------------------------------------------------------
     def __getitem__(self, name: str) -> torch.Tensor:
@@ -139,9 +143,9 @@ class ParamStore:
         for g in groups:
             p = store.tensors[g["name"]]
             if g["state"]:
-                store.optimizer.state[p] = {
-                    k: (v.to(device) if torch.is_tensor(v) and v.dim() > 0 else v) for k, v in g["state"].items()
-                }
+                # every state tensor on the parameter's device, the 0-dim step counter included (fused)
+                store.optimizer.state[p] = {k: (v.to(device) if torch.is_tensor(v) else v)
+                                            for k, v in g["state"].items()}
         return store
 
     def names(self) -> Iterable[str]:

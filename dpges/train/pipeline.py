@@ -44,8 +44,8 @@ from .densify import TrainingError
 RUNTIME_FIELDS = {"resume", "device", "backend", "threads", "log_every", "checkpoint_every", "data", "out",
                   "print_config", "reuse_stages"}
 #: the compiled kernels a baseline mode uses (other modes use all of them)
-STAGE_KERNELS = {"3dgs": ["dpges_projection", "dpges_colour", "dpges_raster3dgs"],
-                 "2dgs": ["dpges_projection", "dpges_colour", "dpges_raster2dgs"]}
+STAGE_KERNELS = {"3dgs": ["dpges_projection", "dpges_colour", "dpges_raster3dgs", "dpges_image_loss"],
+                 "2dgs": ["dpges_projection", "dpges_colour", "dpges_raster2dgs", "dpges_image_loss"]}
 #: options that only say where something is cached: they may differ on resume (the dataset
 #: fingerprint still checks what is read from there); when not given, the run's value is kept
 PLACE_FIELDS = {"undistort_dir"}

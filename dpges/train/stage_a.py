@@ -333,7 +333,7 @@ class StageA:
         n = self.num_splats
         sink = torch.zeros(n, 2, device=self.device, requires_grad=True)
         out, proj = self.render(idx, deg, sink)
-        loss_rgb = rgb_loss(out.color, gt, LAMBDA_DSSIM)
+        loss_rgb = rgb_loss(out.color, gt, LAMBDA_DSSIM, backend=self.cfg.backend)
         loss = loss_rgb
         l_normal = 0.0
         if it > sch.normal_from:

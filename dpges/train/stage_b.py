@@ -232,7 +232,7 @@ class StageB:
         view = self.data.train[self.sampler.next()]
         gt = self.data.image(view).to(self.device)
         out, op, scales = self.render(view.camera, degree=self.sh_degree(j))
-        l_rgb = rgb_loss(out.color, gt)
+        l_rgb = rgb_loss(out.color, gt, backend=self.cfg.backend)
         loss = l_rgb
         if self.densifying(j + 1):
             loss = loss + OPACITY_REG * op.mean() + SCALE_REG * scales.mean()

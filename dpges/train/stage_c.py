@@ -198,7 +198,7 @@ class StageC:
         track = bool(self.cfg.contrib_prune) and j < self.contrib_until
         geo = self.geo_ref is not None
         out = self.render(view.camera, return_score=track, return_maps=geo)
-        l_rgb = rgb_loss(out.color, gt)
+        l_rgb = rgb_loss(out.color, gt, backend=self.cfg.backend)
         l_s = l1(out.peel.color, gt)
         l_scale = surfel_scale_loss(store["s.log_scales"])
         l_t = transmittance_loss(out.peel.trans[..., -1], out.peel.n_layers)
