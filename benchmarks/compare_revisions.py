@@ -14,7 +14,7 @@ seed, the two sides train one after the other, alternating which goes first so t
 stretch of the machine does not favour one side:
 
     python -m dpges train DATA WORK/<side>/seed<k> --preset P --seed k --threads T
-    python -m dpges eval WORK/<side>/seed<k>
+    python -m dpges eval WORK/<side>/seed<k>          (with the new side's code: --eval-code)
 
 It records the wall time of the training command, the seconds of every stage (``stages.json``),
 test PSNR / SSIM / LPIPS-VGG, and prints a table of per-seed values, means, spreads and the
@@ -70,7 +70,8 @@ def run_side(code: Path, build: Path, args: list[str], log: Path) -> float:
     return time.perf_counter() - t0
 
 
-def train_and_eval(side: dict, data: Path, seed: int, a: argparse.Namespace) -> dict:
+def train_and_eval(side: dict, data: Path, seed: int, a: argparse.Namespace, evaluator: dict) -> dict:
+    """Train ``side`` for ``seed`` and evaluate the run with ``evaluator``'s code (a side)."""
     run = side["work"] / f"seed{seed}"
     result = side["work"] / f"seed{seed}.json"
     if result.exists():
@@ -80,7 +81,7 @@ def train_and_eval(side: dict, data: Path, seed: int, a: argparse.Namespace) -> 
     log = side["work"] / f"seed{seed}.log"
     wall = run_side(side["code"], side["build"], ["train", str(data), str(run), "--preset", a.preset, "--seed",
                                                   str(seed), "--threads", str(a.threads), "--log-every", "100"], log)
-    run_side(side["code"], side["build"], ["eval", str(run)], log)
+    run_side(evaluator["code"], evaluator["build"], ["eval", str(run)], log)
     stages = json.loads((run / "stages.json").read_text())
     m = json.loads((run / "eval" / "metrics.json").read_text())
     row = {"seed": seed, "wall_s": wall, "stage_s": {k: v.get("seconds") for k, v in stages.items()},
@@ -121,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="cpu", choices=("cpu", "paper", "tiny"))
     p.add_argument("--demo", action="store_true", help="also time `dpges demo` with fresh kernels on each side")
     p.add_argument("--no-train", action="store_true", help="skip the trainings (with --demo: the demo only)")
+    p.add_argument("--eval-code", choices=("new", "own"), default="new",
+                   help="evaluate both sides' runs with the new side's code (default: one metric implementation; "
+                        "old revisions may not evaluate on today's torch) or each with its own")
     p.add_argument("--work", type=Path, default=Path("dpges-bench/compare_revisions"))
     p.add_argument("--out", type=Path, default=Path("dpges-bench/compare_revisions.json"))
     a = p.parse_args(argv)
@@ -161,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             order = ("old", "new") if seed % 2 == 0 else ("new", "old")
             for name in order:
                 print(f"[{name}] seed {seed}: training ...", flush=True)
-                rows[name].append(train_and_eval(sides[name], data, seed, a))
+                evaluator = sides["new"] if a.eval_code == "new" else sides[name]
+                rows[name].append(train_and_eval(sides[name], data, seed, a, evaluator))
     demos = {name: demo(side, a) for name, side in sides.items()} if a.demo else {}
 
     def agg(name: str) -> dict:
@@ -174,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     doc = {"note": "benchmarks/compare_revisions.py: both sides trained in this session on this machine, "
                    "alternating order per seed; ratio = old mean / new mean (> 1: new is faster)",
            "machine": machine_info(a.threads or None), "data": str(data), "preset": a.preset, "threads": a.threads,
+           "eval_code": a.eval_code,
            "sides": {n: {"rev": s["rev"], "commit": s["commit"]} for n, s in sides.items()},
            "runs": rows, "demo": demos}
     if not a.no_train:

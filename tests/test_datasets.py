@@ -265,6 +265,20 @@ def test_scene_image_cache_respects_budget(tmp_path):
     assert len(nocache.cache) == 0
 
 
+def test_composited_image_cache_returns_fresh_copies_per_background(tmp_path):
+    items = write_nerf_scene(tmp_path / "s", W=16, H=12, n_train=3, n_test=1)
+    scene = load_dataset(tmp_path / "s", num_random_points=10)
+    view, rgba = scene.train[1], items["train"][1][1]
+    a = scene.image(view)
+    first = a.clone()
+    np.testing.assert_allclose(a.numpy(), _composite(rgba, (1.0, 1.0, 1.0)), atol=1e-6)
+    a.fill_(0.5)  # a caller writing into its image must not change the next one
+    b = scene.image(view)
+    assert torch.equal(b, first) and b.data_ptr() != scene.image(view).data_ptr()
+    scene.background = (0.0, 0.0, 0.0)  # another background is another composite, not the cached one
+    np.testing.assert_allclose(scene.image(view).numpy(), _composite(rgba, (0.0, 0.0, 0.0)), atol=1e-6)
+
+
 # ---------------------------------------------------------------------------- COLMAP
 COLMAP_NAMES = [f"img_{k:02d}.png" for k in (7, 3, 11, 0, 5, 9, 1, 10, 2, 8, 4, 6)]  # unsorted on purpose
 

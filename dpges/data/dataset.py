@@ -70,11 +70,14 @@ class SceneData:
     scene_extent: float
     """3DGS ``getNerfppNorm`` radius: 1.1 x max distance of train camera centres from their mean."""
     image_cache_mb: float = 2048
-    """Memory budget (MiB) of the decoded-image LRU cache."""
+    """Memory budget (MiB) of the decoded-image LRU cache (and a quarter of it again for the
+    composited training images, see ``image``)."""
     _cache: ImageCache = field(init=False, repr=False)
+    _rgb_cache: ImageCache = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._cache = ImageCache(int(self.image_cache_mb * 1024 * 1024))
+        self._rgb_cache = ImageCache(int(self.image_cache_mb * 1024 * 1024) // 4)
 
     @property
     def cache(self) -> ImageCache:
@@ -99,9 +102,15 @@ class SceneData:
         return premultiply(arr) if arr.dtype == np.uint8 else arr
 
     def image(self, view: View) -> torch.Tensor:
-        """(H, W, 3) float32 in [0, 1]: ``rgb * a + background * (1 - a)``."""
-        rgb, _ = composite(self._premultiplied(view), self.background)
-        return rgb
+        """(H, W, 3) float32 in [0, 1]: ``rgb * a + background * (1 - a)``; a new tensor each call.
+
+        The composited image is cached too (its own LRU, a quarter of ``image_cache_mb``): training
+        asks for one every iteration, and converting and compositing a cached uint8 image took
+        1.5-2.5 ms of a 50-60 ms iteration at 200x200 (``dpges bench train-profile``, "data")."""
+        cam = view.camera
+        key = (str(view.image_path), str(view.mask_path), cam.width, cam.height, tuple(self.background))
+        rgb = self._rgb_cache.get(key, lambda: composite(self._premultiplied(view), self.background)[0].numpy())
+        return torch.from_numpy(rgb.copy())  # a copy: a caller writing into it must not change the cache
 
     def alpha(self, view: View) -> torch.Tensor | None:
         """(H, W) float32 alpha, or None when the file has no alpha channel (all opaque)."""
