@@ -382,6 +382,33 @@ def test_splat_depth_cull_skips_match_reference(ext):
     _compare_splat(ref, cpp, gref, gcpp, F64_RTOL, True, True)
 
 
+def test_splat_backward_with_the_forwards_precompute_is_bit_identical(ext):
+    """The forward hands its per-call precompute (entries, row table) to the backward, which then
+    skips computing it: the gradients must be the same bits as when the backward recomputes it,
+    and a precompute of another binning is refused."""
+    W, H = 45, 38
+    gp, gcol, peel = _splat_inputs(W, H, 10, 90, 3, 31, F32)
+    args = [t.detach().contiguous() for t in (gp.means2d, gp.conics, gp.opacities, gcol)]
+    args += [gp.depths.detach().float().contiguous(), gp.radii.detach().float().contiguous(),
+             gp.valid.contiguous(), peel.trans.detach().contiguous(), peel.depths_adj.detach().contiguous(),
+             peel.d_cull.detach().contiguous()]
+    kept = ext.splat_forward(*args, True, True)
+    plain = ext.splat_forward(*args, True)  # keep defaults to False: no precompute returned
+    for a, b in zip(kept[:7], plain[:7]):
+        assert torch.equal(a, b)
+    assert kept[7].numel() > 0 and kept[8].numel() > 0 and plain[7].numel() == 0
+    g = torch.Generator().manual_seed(5)
+    gc, gw = torch.randn(H, W, 3, generator=g), torch.randn(H, W, generator=g)
+    binning = kept[3:7]
+    with_pre = ext.splat_backward(*args, *binning, gc, gw, True, kept[7], kept[8])
+    without = ext.splat_backward(*args, *binning, gc, gw, True)
+    assert float(with_pre[0].abs().max()) > 0
+    for a, b in zip(with_pre, without):
+        assert torch.equal(a, b)
+    with pytest.raises(RuntimeError, match="does not belong to this binning"):
+        ext.splat_backward(*args, *binning, gc, gw, True, kept[7][:-64], kept[8])
+
+
 def test_splat_public_dispatch_and_permutation_invariance(ext):
     W, H = 27, 22
     gp, gcol, peel = _splat_inputs(W, H, 8, 40, 3, 11, F64)

@@ -34,12 +34,14 @@ class _GaussianSplatFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colours, trans, depths, radii, valid, dadj, dcull, ext, trans_grad,
                 want_score):
-        color, weight, score, tp, te, ep, pp = ext.splat_forward(means2d, conics, opacities, colours, depths, radii,
-                                                                 valid, trans, dadj, dcull, want_score)
+        # keep: the per-call precompute goes to the backward, which would otherwise redo it
+        keep = any(ctx.needs_input_grad[:5])
+        color, weight, score, tp, te, ep, pp, pre_e, pre_c = ext.splat_forward(
+            means2d, conics, opacities, colours, depths, radii, valid, trans, dadj, dcull, want_score, keep)
         ctx.ext = ext
         ctx.trans_grad = trans_grad
         ctx.save_for_backward(means2d, conics, opacities, colours, trans, depths, radii, valid, dadj, dcull, tp, te, ep,
-                              pp)
+                              pp, pre_e, pre_c)
         ctx.mark_non_differentiable(score)
         ctx.set_materialize_grads(False)
         return color, weight, score
@@ -47,14 +49,15 @@ class _GaussianSplatFn(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_color, g_weight, _g_score):
-        means2d, conics, opacities, colours, trans, depths, radii, valid, dadj, dcull, tp, te, ep, pp = ctx.saved_tensors
+        means2d, conics, opacities, colours, trans, depths, radii, valid, dadj, dcull, tp, te, ep, pp, pre_e, pre_c = \
+            ctx.saved_tensors
         e = means2d.new_empty(0)
         gc = e if g_color is None else g_color.contiguous()
         gw = e if g_weight is None else g_weight.contiguous()
         want_trans = ctx.trans_grad and ctx.needs_input_grad[4]
         d_mn, d_cn, d_op, d_col, d_tr = ctx.ext.splat_backward(means2d, conics, opacities, colours, depths, radii,
                                                                valid, trans, dadj, dcull, tp, te, ep, pp, gc, gw,
-                                                               want_trans)
+                                                               want_trans, pre_e, pre_c)
         return (d_mn, d_cn, d_op, d_col, d_tr if want_trans else None,
                 None, None, None, None, None, None, None, None)
 

@@ -1,5 +1,5 @@
 // The photometric loss's two image terms, L1 and SSIM, in one pass with their gradient
-// (CPU/OpenMP).  Reference: dpges/kernels/ssim.py (SSIM, docs/METHOD.md §5) and
+// (CPU/OpenMP).  Reference: dpges/kernels/ssim.py (SSIM; docs/METHOD.md §7, "How L_rgb is computed here") and
 // dpges/train/losses.py::l1; the Python side is dpges/kernels/_image_loss_cpp.py.
 //
 // Why compiled: the reference SSIM is ~20 torch ops on (H, W, 3) images plus two grouped

@@ -31,6 +31,7 @@
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <optional>
 #include <type_traits>
 #include <vector>
 
@@ -531,7 +532,7 @@ struct GaussEntry {
     // Inclusive pixel ranges of the box (image-clipped; then tile-clipped).  lo > hi: nothing
     // can contribute (invalid, off-screen, or a PD conic with opacity < 1/255).
     int lo, hi, ylo, yhi;
-    int32_t rows;  // row py's column range is SplatRows::cols[2 (rows + py)] .. [2 (rows + py) + 1]
+    int32_t rows;  // row py's column range is SplatPre::cols[2 (rows + py)] .. [2 (rows + py) + 1]
 };
 static_assert(sizeof(GaussEntry<float>) == 64, "one cache line per entry");
 
@@ -543,12 +544,14 @@ struct EllipseRows {
     double t2, inv_a;
 };
 
-/// Column range [l, h] (image columns, inclusive; l > h: empty) of every row of a live
+/// What every splat pass precomputes once per call, kept in tensors so that the forward can hand
+/// it to the backward (the backward then skips it: ~a fifth of the forward's kernel time):
+/// `entries` holds the GaussEntry<T> of every tile-list position as raw bytes (tile order), `cols`
+/// the column range [l, h] (image columns, inclusive; l > h: empty) of every row of every live
 /// Gaussian's box, computed once per call and clipped to each tile by tile_row_cols.
-struct SplatRows {
-    std::vector<int32_t> cols;
+struct SplatPre {
+    Tensor entries, cols;
 };
-
 /// Fills `ge` and `er` for Gaussian g; false if nothing of it can contribute.
 template <typename T>
 bool precompute_gauss(GaussEntry<T>& ge, EllipseRows& er, int64_t g, const T* mn, const T* cn, const T* op,
@@ -611,11 +614,11 @@ void fill_rows(const GaussEntry<T>& ge, const EllipseRows& er, int32_t* out) {
 /// Per-Gaussian values for every tile-list position q (tile-major), so that a tile reads its
 /// Gaussians sequentially instead of gathering them from all over memory (memory ~ entries;
 /// measured: gathering through the entry lists instead makes the splat 1.2x slower), and the
-/// row table `rows`.
+/// row table.
 template <typename T>
-std::vector<GaussEntry<T>> precompute_all(const T* mn, const T* cn, const T* op, const T* col, const T* dep,
-                                          const T* rad, const bool* valid, int64_t M, int W, int H,
-                                          const Binning& bin, int nt, SplatRows& rows) {
+SplatPre precompute_all(const T* mn, const T* cn, const T* op, const T* col, const T* dep, const T* rad,
+                        const bool* valid, int64_t M, int W, int H, const Binning& bin, int nt,
+                        const at::TensorOptions& opt) {
     std::vector<GaussEntry<T>> pre(static_cast<size_t>(M));
     std::vector<EllipseRows> ell(static_cast<size_t>(M));
 #pragma omp parallel for schedule(static) num_threads(nt) if (M > kMinParallel)
@@ -632,8 +635,9 @@ std::vector<GaussEntry<T>> precompute_all(const T* mn, const T* cn, const T* op,
         TORCH_CHECK(n < (int64_t(1) << 30), "gaussian_splat: the Gaussians' screen boxes cover more than 2^30 rows "
                     "in all; render at a lower resolution or with fewer Gaussians");
     }
-    rows.cols.resize(size_t(2 * n));
-    int32_t* rc = rows.cols.data();
+    SplatPre out;
+    out.cols = torch::empty({2 * n}, opt.dtype(torch::kInt32));
+    int32_t* rc = out.cols.data_ptr<int32_t>();
 #pragma omp parallel for schedule(static) num_threads(nt) if (M > kMinParallel)
     for (int64_t g = 0; g < M; ++g) {
         const GaussEntry<T>& ge = pre[size_t(g)];
@@ -642,10 +646,28 @@ std::vector<GaussEntry<T>> precompute_all(const T* mn, const T* cn, const T* op,
     const int64_t E = bin.tile_ent.numel();
     const int32_t* te = bin.tile_ent.data_ptr<int32_t>();
     const int32_t* epr = bin.ent_prim.data_ptr<int32_t>();
-    std::vector<GaussEntry<T>> by_q(static_cast<size_t>(E));
+    out.entries = torch::empty({E * int64_t(sizeof(GaussEntry<T>))}, opt.dtype(at::kByte));
+    GaussEntry<T>* by_q = reinterpret_cast<GaussEntry<T>*>(out.entries.data_ptr<uint8_t>());
 #pragma omp parallel for schedule(static) num_threads(nt) if (E > kMinParallel)
-    for (int64_t q = 0; q < E; ++q) by_q[size_t(q)] = pre[size_t(epr[te[q]])];
-    return by_q;
+    for (int64_t q = 0; q < E; ++q) by_q[q] = pre[size_t(epr[te[q]])];
+    return out;
+}
+
+/// The handed-over precompute if it is one for these entries (else a new one), and typed
+/// views of it.
+template <typename T>
+SplatPre reuse_or_precompute(const SplatPre& given, const T* mn, const T* cn, const T* op, const T* col,
+                             const T* dep, const T* rad, const bool* valid, int64_t M, int W, int H,
+                             const Binning& bin, int nt, const at::TensorOptions& opt) {
+    const int64_t E = bin.tile_ent.numel();
+    if (given.entries.defined() && given.entries.numel() > 0) {
+        TORCH_CHECK(given.entries.scalar_type() == at::kByte &&
+                        given.entries.numel() == E * int64_t(sizeof(GaussEntry<T>)) && given.entries.is_contiguous() &&
+                        given.cols.defined() && given.cols.scalar_type() == torch::kInt32 && given.cols.is_contiguous(),
+                    "splat_backward: the forward's precompute (entries, cols) does not belong to this binning");
+        return given;
+    }
+    return precompute_all<T>(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt, opt);
 }
 
 /// The entry of Gaussian `src` in tile [X0, X1] x [Y0, Y1]: false if nothing can contribute
@@ -675,11 +697,11 @@ inline bool tile_row_cols(const GaussEntry<T>& ge, const int32_t* rc, int py, in
 /// order and the entries in tile order, so each entry's first row lookup would otherwise wait on
 /// memory (measured: a fifth of the backward).
 template <typename T>
-inline void prefetch_rows(const std::vector<GaussEntry<T>>& pre, int64_t q, int64_t qend, const int32_t* rc, int Y0) {
+inline void prefetch_rows(const GaussEntry<T>* pre, int64_t q, int64_t qend, const int32_t* rc, int Y0) {
 #if defined(__GNUC__)
     constexpr int64_t kAhead = 4;
     if (q + kAhead < qend) {
-        const GaussEntry<T>& n = pre[size_t(q + kAhead)];
+        const GaussEntry<T>& n = pre[q + kAhead];
         if (n.lo <= n.hi) __builtin_prefetch(rc + 2 * (int64_t(n.rows) + std::max(Y0, n.ylo)));
     }
 #endif
@@ -719,7 +741,7 @@ template <typename T>
 void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tensor& opac, const Tensor& colours,
                         const Tensor& depths, const Tensor& radii, const Tensor& trans, const Tensor& dadj,
                         const Tensor& dcull, const bool* valid, int W, int H, int K, bool want_score,
-                        const Binning& bin, T* o_col, T* o_w, T* o_score) {
+                        const Binning& bin, T* o_col, T* o_w, T* o_score, SplatPre& sp) {
     const T *mn = means2d.data_ptr<T>(), *cn = conics.data_ptr<T>(), *op = opac.data_ptr<T>(),
             *col = colours.data_ptr<T>(), *dep = depths.data_ptr<T>(), *rad = radii.data_ptr<T>();
     const T *tr = trans.data_ptr<T>(), *da = dadj.data_ptr<T>(), *dc = dcull.data_ptr<T>();
@@ -733,9 +755,9 @@ void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tenso
     const int64_t ntiles = bin.tile_ptr.numel() - 1;
     std::vector<T> part_score(want_score ? size_t(E) : 0);
     const int nt = num_threads();
-    SplatRows rows;
-    const std::vector<GaussEntry<T>> pre = precompute_all(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt, rows);
-    const int32_t* rc = rows.cols.data();
+    sp = precompute_all<T>(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt, means2d.options());
+    const GaussEntry<T>* pre = reinterpret_cast<const GaussEntry<T>*>(sp.entries.data_ptr<uint8_t>());
+    const int32_t* rc = sp.cols.data_ptr<int32_t>();
 
 #pragma omp parallel num_threads(nt) if (ntiles > 1)
     {
@@ -757,7 +779,7 @@ void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tenso
             for (int64_t q = tp[t]; q < tp[t + 1]; ++q) {
                 prefetch_rows(pre, q, tp[t + 1], rc, Y0);
                 GaussEntry<T> g;
-                if (!load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) continue;
+                if (!load_gauss(g, pre[q], X0, Y0, X1, Y1, st.dc_tile)) continue;
                 SPLAT_FOR_CHUNKS(g) {
 #pragma omp simd
                     for (int j = 0; j < CH; ++j) {
@@ -786,7 +808,7 @@ void splat_forward_impl(const Tensor& means2d, const Tensor& conics, const Tenso
                 prefetch_rows(pre, q, tp[t + 1], rc, Y0);
                 GaussEntry<T> g;
                 T best = T(0);
-                if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) {
+                if (load_gauss(g, pre[q], X0, Y0, X1, Y1, st.dc_tile)) {
                     const T cm = std::max(std::abs(g.c0), std::max(std::abs(g.c1), std::abs(g.c2)));
                     SPLAT_FOR_CHUNKS(g) {
                         T bm = T(0);
@@ -817,7 +839,8 @@ template <typename T>
 void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tensor& opac, const Tensor& colours,
                          const Tensor& depths, const Tensor& radii, const Tensor& trans, const Tensor& dadj,
                          const Tensor& dcull, const bool* valid, int W, int H, int K, const Binning& bin,
-                         const T* gC, const T* gW, T* d_mn, T* d_cn, T* d_op, T* d_col, T* d_tr) {
+                         const T* gC, const T* gW, T* d_mn, T* d_cn, T* d_op, T* d_col, T* d_tr,
+                         const SplatPre& given) {
     const T *mn = means2d.data_ptr<T>(), *cn = conics.data_ptr<T>(), *op = opac.data_ptr<T>(),
             *col = colours.data_ptr<T>(), *dep = depths.data_ptr<T>(), *rad = radii.data_ptr<T>();
     const T *tr = trans.data_ptr<T>(), *da = dadj.data_ptr<T>(), *dc = dcull.data_ptr<T>();
@@ -831,9 +854,10 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
     const int64_t ntiles = bin.tile_ptr.numel() - 1;
     std::vector<T> part(size_t(E) * NPG_SPLAT);
     const int nt = num_threads();
-    SplatRows rows;
-    const std::vector<GaussEntry<T>> pre = precompute_all(mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt, rows);
-    const int32_t* rc = rows.cols.data();
+    const SplatPre sp = reuse_or_precompute<T>(given, mn, cn, op, col, dep, rad, valid, M, W, H, bin, nt,
+                                                means2d.options());
+    const GaussEntry<T>* pre = reinterpret_cast<const GaussEntry<T>*>(sp.entries.data_ptr<uint8_t>());
+    const int32_t* rc = sp.cols.data_ptr<int32_t>();
 
 #pragma omp parallel num_threads(nt) if (ntiles > 1)
     {
@@ -875,7 +899,7 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
                 for (int k = 0; k < NPG_SPLAT; ++k)
                     for (int j = 0; j < CH; ++j) acc[k][j] = T(0);
                 bool hit = false;  // some chunk was evaluated
-                if (load_gauss(g, pre[size_t(q)], X0, Y0, X1, Y1, st.dc_tile)) {
+                if (load_gauss(g, pre[q], X0, Y0, X1, Y1, st.dc_tile)) {
                     SPLAT_FOR_CHUNKS(g) {
                         hit = true;
 #pragma omp simd
@@ -942,7 +966,8 @@ void splat_backward_impl(const Tensor& means2d, const Tensor& conics, const Tens
 }
 
 std::vector<Tensor> splat_forward(Tensor means2d, Tensor conics, Tensor opac, Tensor colours, Tensor depths,
-                                  Tensor radii, Tensor valid, Tensor trans, Tensor dadj, Tensor dcull, bool score) {
+                                  Tensor radii, Tensor valid, Tensor trans, Tensor dadj, Tensor dcull, bool score,
+                                  bool keep) {
     const int64_t H = trans.size(0), W = trans.size(1), K = trans.size(2) - 1;
     TORCH_CHECK(K >= 1 && K <= kMaxLayers, "trans must have 2..5 channels (K = 1..4 layers)");
     const int64_t M = means2d.size(0);
@@ -951,20 +976,22 @@ std::vector<Tensor> splat_forward(Tensor means2d, Tensor conics, Tensor opac, Te
     Tensor o_w = torch::empty({H, W}, opt);
     Tensor o_score = score ? torch::empty({M}, opt) : torch::empty({0}, opt);
     Binning bin;
+    SplatPre sp;
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "splat_forward", [&] {
         bin = bin_boxes<scalar_t>(means2d.data_ptr<scalar_t>(), radii.data_ptr<scalar_t>(), 1, 0,
                                   valid.data_ptr<bool>(), M, int(W), int(H));
         splat_forward_impl<scalar_t>(means2d, conics, opac, colours, depths, radii, trans, dadj, dcull,
                                      valid.data_ptr<bool>(), int(W), int(H), int(K), score, bin, o_col.data_ptr<scalar_t>(),
-                                     o_w.data_ptr<scalar_t>(), score ? o_score.data_ptr<scalar_t>() : nullptr);
+                                     o_w.data_ptr<scalar_t>(), score ? o_score.data_ptr<scalar_t>() : nullptr, sp);
     });
-    return {o_col, o_w, o_score, bin.tile_ptr, bin.tile_ent, bin.ent_prim, bin.prim_ptr};
+    if (!keep) sp = SplatPre{torch::empty({0}, opt.dtype(at::kByte)), torch::empty({0}, opt.dtype(torch::kInt32))};
+    return {o_col, o_w, o_score, bin.tile_ptr, bin.tile_ent, bin.ent_prim, bin.prim_ptr, sp.entries, sp.cols};
 }
 
 std::vector<Tensor> splat_backward(Tensor means2d, Tensor conics, Tensor opac, Tensor colours, Tensor depths,
                                    Tensor radii, Tensor valid, Tensor trans, Tensor dadj, Tensor dcull, Tensor tile_ptr,
                                    Tensor tile_ent, Tensor ent_prim, Tensor prim_ptr, Tensor gC, Tensor gW,
-                                   bool trans_grad) {
+                                   bool trans_grad, std::optional<Tensor> pre_entries, std::optional<Tensor> pre_cols) {
     const int64_t H = trans.size(0), W = trans.size(1), K = trans.size(2) - 1;
     TORCH_CHECK(K >= 1 && K <= kMaxLayers, "trans must have 2..5 channels (K = 1..4 layers)");
     const int64_t M = means2d.size(0);
@@ -979,7 +1006,8 @@ std::vector<Tensor> splat_backward(Tensor means2d, Tensor conics, Tensor opac, T
                                       valid.data_ptr<bool>(), int(W), int(H), int(K), bin, opt_ptr<scalar_t>(gC), opt_ptr<scalar_t>(gW),
                                       d_mn.data_ptr<scalar_t>(), d_cn.data_ptr<scalar_t>(),
                                       d_op.data_ptr<scalar_t>(), d_col.data_ptr<scalar_t>(),
-                                      trans_grad ? d_tr.data_ptr<scalar_t>() : nullptr);
+                                      trans_grad ? d_tr.data_ptr<scalar_t>() : nullptr,
+                                      SplatPre{pre_entries.value_or(Tensor()), pre_cols.value_or(Tensor())});
     });
     return {d_mn, d_cn, d_op, d_col, d_tr};
 }
@@ -997,13 +1025,20 @@ TORCH_LIBRARY(dpges_peel_splat, m) {
     //               prim_ptr, W, H, K, w, near, gC, gT, gA, gD, gN) -> [d_transmats, d_colours, d_normals,
     //               d_background] (empty gradient tensors mean zero)
     m.def("peel_backward", &peel_backward);
-    // splat_forward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, score)
-    //   -> [color, weight, score, tile_ptr, tile_ent, ent_prim, prim_ptr]
-    m.def("splat_forward", &splat_forward);
+    // splat_forward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, score,
+    //               keep=False) -> [color, weight, score, tile_ptr, tile_ent, ent_prim, prim_ptr, pre_entries,
+    //               pre_cols] (the last two, for splat_backward, empty unless keep)
+    m.def("splat_forward(Tensor means2d, Tensor conics, Tensor opacities, Tensor colours, Tensor depths, "
+          "Tensor radii, Tensor valid, Tensor trans, Tensor depths_adj, Tensor d_cull, bool score, "
+          "bool keep=False) -> Tensor[]", &splat_forward);
     // splat_backward(means2d, conics, opacities, colours, depths, radii, valid, trans, depths_adj, d_cull, tile_ptr,
-    //                tile_ent, ent_prim, prim_ptr, gC, gW, trans_grad) -> [d_means2d, d_conics, d_opacities,
-    //                d_colours, d_trans]
-    m.def("splat_backward", &splat_backward);
+    //                tile_ent, ent_prim, prim_ptr, gC, gW, trans_grad, pre_entries=None, pre_cols=None)
+    //   -> [d_means2d, d_conics, d_opacities, d_colours, d_trans]; without the forward's precompute it
+    //   computes it again (same values)
+    m.def("splat_backward(Tensor means2d, Tensor conics, Tensor opacities, Tensor colours, Tensor depths, "
+          "Tensor radii, Tensor valid, Tensor trans, Tensor depths_adj, Tensor d_cull, Tensor tile_ptr, "
+          "Tensor tile_ent, Tensor ent_prim, Tensor prim_ptr, Tensor gC, Tensor gW, bool trans_grad, "
+          "Tensor? pre_entries=None, Tensor? pre_cols=None) -> Tensor[]", &splat_backward);
     m.def("tile_size", []() -> int64_t { return TS; });
     DPGES_THREAD_OPS(m);
     m.def("exp_fast", [](const Tensor& x) -> Tensor {
