@@ -8,7 +8,10 @@ Forward and backward traverse 16x16 tiles; inside a tile each Gaussian visits on
 its box (SIMD over 8-pixel row chunks), per-pixel sums are kept in tile-local arrays, and
 per-Gaussian gradients are reduced deterministically (per (Gaussian, tile) partial sums added in
 tile order), so results do not depend on the thread count.  With ``return_score`` the forward
-makes a second pass over the tile to evaluate max_ch|c| alpha t_s / (1 + W_G).
+makes a second pass over the tile to evaluate max_ch|c| alpha t_s / (1 + W_G).  When a gradient
+will be needed the forward also returns its per-call precompute (per-entry Gaussian constants in
+tile order and the rows' column ranges, ~13 MB on a trained lego view), which the backward reuses
+instead of computing it again (same values; 15 % of the backward).
 
 Gradients: means2d, conics, opacities, colours, and trans (all K+1 channels, dL/dT_m +=
 alpha (c . dL/dC_G + dL/dW_G)) unless ``trans_grad=False``.  depths, radii, depths_adj, d_cull
