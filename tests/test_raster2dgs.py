@@ -577,6 +577,33 @@ def test_depth_to_normal_gradient():
     assert torch.autograd.gradcheck(lambda t: depth_to_normal(t, V, K), (d,))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cpp_binning_lists_each_tile_front_to_back_stably(dtype):
+    """The compiled binning's depth sort (a radix sort on the depth bits) must give every tile the
+    order of a stable sort by depth: ties (several primitives at one depth, -0 and +0) in index
+    order, negative depths first."""
+    from dpges.kernels._build import load_extension
+    from dpges.kernels.raster2dgs import _EXT
+
+    ext = load_extension(*_EXT)
+    g = torch.Generator().manual_seed(4)
+    n, w, h = 900, 70, 50
+    means = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([w, h], dtype=torch.float64)
+    half = 1.0 + 12.0 * torch.rand(n, 2, generator=g, dtype=torch.float64)
+    levels = torch.tensor([-2.5, -0.0, 0.0, 0.7, 0.7000001, 3.0, 1e30], dtype=torch.float64)
+    depths = levels[torch.randint(0, len(levels), (n,), generator=g)]
+    depths[::7] = torch.rand(len(depths[::7]), generator=g, dtype=torch.float64) * 5
+    valid = torch.rand(n, generator=g) < 0.9
+    boxes, tile_off, tile_prims, _, _ = ext.bin(means.to(dtype).contiguous(), half.to(dtype).contiguous(),
+                                                depths.to(dtype).contiguous(), valid.contiguous(), w, h)
+    d = depths.to(dtype).tolist()
+    t_off, t_prims = tile_off.tolist(), tile_prims.tolist()
+    assert len(t_prims) > 2 * n
+    for t in range(len(t_off) - 1):
+        lst = t_prims[t_off[t]:t_off[t + 1]]
+        assert lst == sorted(lst, key=lambda i: (d[i], i)), t  # -0.0 == 0.0 as keys
+
+
 def test_cpp_deterministic_across_thread_counts():
     sc = make_scene(40, 40, 200, seed=9, dtype=torch.float32)
     runs = []
