@@ -17,10 +17,9 @@
 #endif
 #include <cstdint>
 #include <numeric>
-#include <cstring>
-#include <type_traits>
 #include <vector>
 
+#include "depth_sort.h"
 #include "raster2dgs_math.h"
 #include "vector_math.h"  // lane_sum (exp_fast comes through raster2dgs_math.h)
 
@@ -60,41 +59,6 @@ void check_cpu_contig(const torch::Tensor& t, const char* name) {
 // Binning
 // ---------------------------------------------------------------------------------------------
 
-// Stable sort of `order` (ascending primitive indices) by depth, front to back: the order of
-// std::stable_sort with d[a] < d[b], by an LSD radix sort on the depths' bits mapped to unsigned
-// integers in the same order (negative floats: all bits flipped; others: the sign bit set; -0 is
-// made +0 first, as the comparison does not tell them apart).  Valid primitives have finite
-// depths (> near).  On 25k primitives it takes a tenth of the comparison sort's time, whose
-// key loads d[a] jump all over memory (a twelfth of a stage-A iteration before).
-template <typename T>
-void sort_by_depth(std::vector<int32_t>& order, const T* d) {
-  using K = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
-  constexpr int kBits = 8 * int(sizeof(K));
-  const size_t n = order.size();
-  if (n < 2) return;
-  std::vector<K> key(n), key_tmp(n);
-  std::vector<int32_t> idx_tmp(n);
-  for (size_t i = 0; i < n; ++i) {
-    const T v = d[order[i]] + T(0);  // -0 + 0 = +0
-    K b;
-    std::memcpy(&b, &v, sizeof(K));
-    key[i] = (b >> (kBits - 1)) ? ~b : (b | (K(1) << (kBits - 1)));
-  }
-  for (int shift = 0; shift < kBits; shift += 8) {
-    size_t count[257] = {0};
-    for (size_t i = 0; i < n; ++i) ++count[((key[i] >> shift) & 0xFF) + 1];
-    if (count[((key[0] >> shift) & 0xFF) + 1] == n) continue;  // every key has this digit: order stays
-    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
-    for (size_t i = 0; i < n; ++i) {
-      const size_t pos = count[(key[i] >> shift) & 0xFF]++;
-      key_tmp[pos] = key[i];
-      idx_tmp[pos] = order[i];
-    }
-    key.swap(key_tmp);
-    order.swap(idx_tmp);
-  }
-}
-
 template <typename T>
 std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::Tensor& half, const torch::Tensor& depths,
                                     const torch::Tensor& valid, int64_t W, int64_t H) {
@@ -127,7 +91,7 @@ std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::T
     order.push_back(int32_t(i));
     n_pairs_of[i] = int64_t(b[1] / kTile - b[0] / kTile + 1) * int64_t(b[3] / kTile - b[2] / kTile + 1);
   }
-  sort_by_depth<T>(order, d);
+  dpges::sort_by_depth(order, d);
 
   std::vector<int64_t> tile_count(n_tiles + 1, 0);
   for (int32_t i : order) {

@@ -24,6 +24,7 @@
 #include <cstdint>
 #include <vector>
 
+#include "depth_sort.h"
 #include "raster3dgs_math.h"
 #include "vector_math.h"  // exp_fast: an inline exp for the `omp simd` lane loops
 
@@ -105,9 +106,7 @@ Binning bin_gaussians(const T* means2d, const T* opac, const T* depths, const T*
   for (int64_t g = 0; g < M; ++g)
     if (gcount[g] > 0) order.push_back(g);
   // Ties in depth are broken by index: the same order as the reference's stable sorts.
-  std::sort(order.begin(), order.end(), [depths](int64_t i, int64_t j) {
-    return depths[i] < depths[j] || (depths[i] == depths[j] && i < j);
-  });
+  dpges::sort_by_depth(order, depths);
 
   bn.tile_offsets = torch::zeros({ntiles + 1}, torch::kInt64);
   int64_t* toff = bn.tile_offsets.data_ptr<int64_t>();
