@@ -26,7 +26,7 @@ def rgb_loss(render: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2, 
     """(1 − λ) L1 + λ (1 − SSIM); images (H,W,3).  Both terms come from one compiled op on CPU
     (``dpges.kernels.ssim.l1_ssim``; ``backend="torch"``: the reference ops)."""
     if lambda_dssim <= 0:
-        return l1(render, gt)
+        return (1.0 - lambda_dssim) * l1(render, gt)
     l1_term, ssim_term = l1_ssim(render, gt, backend=backend)
     return (1.0 - lambda_dssim) * l1_term + lambda_dssim * (1.0 - ssim_term)
 

@@ -97,34 +97,25 @@ void l1_ssim_impl(const T* x, const T* y, int64_t H, int64_t W, int64_t C, const
     });
 
     dpges::parallel_for(0, H, 8, [&](int64_t r0, int64_t r1) {
-        std::unique_ptr<T[]> v(new T[6 * M]);
+        std::unique_ptr<T[]> v(new T[9 * M]);
         for (int64_t r = r0; r < r1; ++r) {
             for (int s = 0; s < 5; ++s) blur_col<T>(hb.get() + s * P, v.get() + s * M, r, H, M, g, K);
             const T *mx = v.get(), *my = mx + M, *exx = my + M, *eyy = exx + M, *exy = eyy + M;
             T* sr = v.get() + 5 * M;  // S of this row, summed below in double
-            T* a1 = want_grad ? part.get() + r * M : sr;  // (unused when no gradient is wanted)
-            T* a2 = want_grad ? part.get() + P + r * M : sr;
-            T* a3 = want_grad ? part.get() + 2 * P + r * M : sr;
-            if (want_grad) {
+            // the partials go to the gradient's planes, or to scratch rows when none is wanted
+            T* a1 = want_grad ? part.get() + r * M : v.get() + 6 * M;
+            T* a2 = want_grad ? part.get() + P + r * M : v.get() + 7 * M;
+            T* a3 = want_grad ? part.get() + 2 * P + r * M : v.get() + 8 * M;
 #pragma omp simd
-                for (int64_t j = 0; j < M; ++j) {
-                    const T mxy = mx[j] * my[j], mx2 = mx[j] * mx[j], my2 = my[j] * my[j];
-                    const T n1 = T(2) * mxy + c1, n2 = T(2) * (exy[j] - mxy) + c2;
-                    const T d1 = mx2 + my2 + c1, d2 = (exx[j] - mx2) + (eyy[j] - my2) + c2;
-                    const T inv_den = T(1) / (d1 * d2), s = n1 * n2 * inv_den;
-                    sr[j] = s;
-                    a1[j] = T(2) * my[j] * (n2 - n1) * inv_den + T(2) * mx[j] * s * (T(1) / d2 - T(1) / d1);
-                    a2[j] = -s / d2;
-                    a3[j] = T(2) * n1 * inv_den;
-                }
-            } else {
-#pragma omp simd
-                for (int64_t j = 0; j < M; ++j) {
-                    const T mxy = mx[j] * my[j], mx2 = mx[j] * mx[j], my2 = my[j] * my[j];
-                    const T n1 = T(2) * mxy + c1, n2 = T(2) * (exy[j] - mxy) + c2;
-                    const T d1 = mx2 + my2 + c1, d2 = (exx[j] - mx2) + (eyy[j] - my2) + c2;
-                    sr[j] = n1 * n2 / (d1 * d2);
-                }
+            for (int64_t j = 0; j < M; ++j) {
+                const T mxy = mx[j] * my[j], mx2 = mx[j] * mx[j], my2 = my[j] * my[j];
+                const T n1 = T(2) * mxy + c1, n2 = T(2) * (exy[j] - mxy) + c2;
+                const T d1 = mx2 + my2 + c1, d2 = (exx[j] - mx2) + (eyy[j] - my2) + c2;
+                const T inv_den = T(1) / (d1 * d2), s = n1 * n2 * inv_den;
+                sr[j] = s;
+                a1[j] = T(2) * my[j] * (n2 - n1) * inv_den + T(2) * mx[j] * s * (T(1) / d2 - T(1) / d1);
+                a2[j] = -s / d2;
+                a3[j] = T(2) * n1 * inv_den;
             }
             const T* xr = x + r * M;
             const T* yr = y + r * M;
