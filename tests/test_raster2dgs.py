@@ -620,3 +620,32 @@ def test_cpp_deterministic_across_thread_counts():
             assert torch.equal(getattr(o0, k), getattr(o, k)), k
         for k in g0:
             assert torch.equal(g0[k], g[k]), k
+
+
+def test_cpp_backward_row_skipping_is_exact():
+    """The forward's per-pair row mask (pair_rows) lets the backward skip the rows and pairs with
+    no blended fragment: the gradients are bitwise those of evaluating every row, the mask marks
+    exactly the primitives that were blended somewhere, and it does skip work on a scene with
+    early termination."""
+    from dpges.kernels._build import EXTENSIONS, load_extension
+
+    ext = load_extension("dpges_raster2dgs", EXTENSIONS["dpges_raster2dgs"])
+    W, H = 48, 40
+    sc = make_scene(W, H, 400, seed=5, dtype=torch.float32, opacity=(0.5, 0.99))
+    half = _half_extents(sc["radii"], CUTOFF).contiguous()
+    bins = ext.bin(sc["means2d"].contiguous(), half, sc["depths"].contiguous(), sc["valid"].contiguous(), W, H)
+    args = [sc["transmats"].reshape(-1, 9).contiguous()] + [
+        sc[k].contiguous() for k in ("colours", "opacities", "means2d", "normals", "background")]
+    outs = ext.forward(*args, *bins, W, H, NEAR, FAR)
+    n_pixels, saved, rows = outs[8], outs[9:14], outs[14]
+    g = torch.Generator().manual_seed(0)
+    gs = [torch.randn(s, generator=g) for s in ((H, W, 3), (H, W), (H, W), (H, W), (H, W, 3), (H, W))]
+    full = ext.backward(*args, *bins, *saved, *gs, W, H, NEAR, FAR)
+    skip = ext.backward(*args, *bins, *saved, *gs, W, H, NEAR, FAR, rows)
+    for a, b in zip(full, skip):
+        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+    assert bool((rows == 0).any()) and bool((rows != 0).any())
+    prim_off, prim_pairs = bins[3].tolist(), bins[4]
+    blended = torch.tensor([bool((rows[prim_pairs[prim_off[i]:prim_off[i + 1]].long()] != 0).any())
+                            for i in range(len(prim_off) - 1)])
+    assert torch.equal(blended, n_pixels > 0)

@@ -408,3 +408,27 @@ def test_with_projection_cpp_matches_reference():
     for k in base:
         assert grads["torch"][k].abs().max() > 0, k
         assert_rel(grads["cpp"][k], grads["torch"][k], 1e-10, f"grad {k}")
+
+
+def test_cpp_backward_row_skipping_is_exact():
+    """The forward's per-pair row mask (pair_rows) lets the backward skip the rows and pairs where
+    nothing was blended: the gradients are bitwise those of evaluating every row, the mask marks
+    exactly the Gaussians blended somewhere, and it skips work behind saturated pixels."""
+    from dpges.kernels._build import EXTENSIONS, load_extension
+
+    ext = load_extension("dpges_raster3dgs", EXTENSIONS["dpges_raster3dgs"])
+    W, H = 50, 40
+    sc = saturating_scene(W, H, 300, seed=3, dtype=torch.float32)
+    args = [sc[k].contiguous() for k in ("means2d", "conics", "opacities", "colours", "depths", "radii")]
+    outs = ext.forward(*args, sc["valid"], W, H)
+    t_final, last, n_pixels, binning, rows = outs[2], outs[3], outs[5], outs[6:10], outs[10]
+    g = torch.Generator().manual_seed(0)
+    gs = [torch.randn(s, generator=g) for s in ((H, W, 3), (H, W), (H, W))]
+    full = ext.backward(*args, W, H, t_final, last, *binning, *gs)
+    skip = ext.backward(*args, W, H, t_final, last, *binning, *gs, rows)
+    for a, b in zip(full, skip):
+        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+    assert bool((rows == 0).any()) and bool((rows != 0).any())
+    g_off, g_slots = binning[2].tolist(), binning[3]
+    blended = torch.tensor([bool((rows[g_slots[g_off[i]:g_off[i + 1]]] != 0).any()) for i in range(len(g_off) - 1)])
+    assert torch.equal(blended, n_pixels > 0)

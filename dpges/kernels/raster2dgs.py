@@ -320,8 +320,10 @@ class _Raster2DGSCpp(torch.autograd.Function):
         args = [M9, colours.detach().contiguous(), opacities.detach().contiguous(), means2d.detach().contiguous(),
                 normals.detach().contiguous(), background.detach().contiguous()]
         outs = ext.forward(*args, *bins, width, height, near, far)
-        color, alpha, dsum, median, normal, dist, count, wmax, npix, t_final, last, med_pos, m1, m2 = outs
-        ctx.save_for_backward(*args, *bins, t_final, last, med_pos, m1, m2)
+        color, alpha, dsum, median, normal, dist, count, wmax, npix, t_final, last, med_pos, m1, m2, rows = outs
+        # rows: per (tile, primitive) pair the tile rows with a blended fragment; the backward
+        # evaluates only those (same gradients, less work; csrc/raster2dgs.cpp)
+        ctx.save_for_backward(*args, *bins, t_final, last, med_pos, m1, m2, rows)
         ctx.ext = ext
         ctx.size = (width, height, near, far)
         ctx.mark_non_differentiable(count, wmax, npix)
@@ -342,7 +344,7 @@ class _Raster2DGSCpp(torch.autograd.Function):
         hw3, hw = (height, width, 3), (height, width)
         gs = [grad(g_color, hw3), grad(g_alpha, hw), grad(g_dsum, hw), grad(g_median, hw), grad(g_normal, hw3),
               grad(g_dist, hw)]
-        d_M, d_c, d_o, d_m, d_n = ctx.ext.backward(*saved, *gs, width, height, near, far)
+        d_M, d_c, d_o, d_m, d_n = ctx.ext.backward(*saved[:-1], *gs, width, height, near, far, saved[-1])
         d_bg = (t_final[..., None] * gs[0]).sum((0, 1))
         return d_M.reshape(-1, 3, 3), d_c, d_o, d_m, d_n, d_bg, None, None, None, None, None, None
 

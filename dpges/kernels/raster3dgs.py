@@ -222,10 +222,12 @@ class _Raster3DGSCpp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colours, depths, radii, valid, width, height, ext):
         args = [t.detach().contiguous() for t in (means2d, conics, opacities, colours, depths, radii)]
-        color, dsum, t_final, last, wmax, npix, toff, tids, goff, gslots = ext.forward(
+        color, dsum, t_final, last, wmax, npix, toff, tids, goff, gslots, rows = ext.forward(
             *args, valid.contiguous(), width, height
         )
-        ctx.save_for_backward(*args, t_final, last, toff, tids, goff, gslots)
+        # rows: per (tile, Gaussian) pair the tile rows where it was blended; the backward
+        # evaluates only those (same gradients, less work; csrc/raster3dgs.cpp)
+        ctx.save_for_backward(*args, t_final, last, toff, tids, goff, gslots, rows)
         ctx.ext = ext
         ctx.size = (width, height)
         ctx.mark_non_differentiable(wmax, npix)
@@ -237,7 +239,7 @@ class _Raster3DGSCpp(torch.autograd.Function):
         width, height = ctx.size
         saved = ctx.saved_tensors
         gs = [g.contiguous() for g in (g_color, g_dsum, g_t)]
-        d_m, d_q, d_o, d_c, d_d = ctx.ext.backward(*saved[:6], width, height, *saved[6:], *gs)
+        d_m, d_q, d_o, d_c, d_d = ctx.ext.backward(*saved[:6], width, height, *saved[6:12], *gs, saved[12])
         return d_m, d_q, d_o, d_c, d_d, None, None, None, None, None
 
 

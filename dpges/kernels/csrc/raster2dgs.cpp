@@ -9,6 +9,13 @@
 // by it (no races on per-pixel outputs).  Per-primitive results (gradients, statistics) are
 // written per (tile, primitive) pair and reduced per primitive in a fixed order, so the output
 // is deterministic whatever the thread count.
+//
+// Forward -> backward hand-over: per (tile, primitive) pair the forward records which tile rows
+// had a blended fragment (``pair_rows``, bit r = row r).  Only blended fragments have a gradient
+// (a fragment at or before a pixel's last blended position is blended iff it exists), so the
+// backward evaluates only those rows and skips the pairs without any: the skipped work adds
+// exact zeros, and the gradients are bit-identical to evaluating everything (which the backward
+// still does when pair_rows is not given).
 #include "dpges_torch.h"
 
 #include <algorithm>
@@ -17,6 +24,7 @@
 #endif
 #include <cstdint>
 #include <numeric>
+#include <optional>
 #include <vector>
 
 #include "depth_sort.h"
@@ -237,6 +245,20 @@ __attribute__((noinline)) void fwd_row(const FragRow<T>& fr, int base, const T* 
   }
 }
 
+// After fwd_row: whether the primitive at pos was blended in some lane of the row, and the
+// number of terminated lanes (a sum of 0/1 values: exact in any order, so the loop vectorises).
+template <typename T>
+inline void row_counts(const FwdTile<T>& st, int base, int32_t pos, bool& any_blend, T& n_done) {
+  int32_t hit = 0;
+#pragma omp simd reduction(| : hit)
+  for (int c = 0; c < kTile; ++c) hit |= int32_t(st.la[base + c] == pos);
+  T nd = T(0);
+#pragma omp simd reduction(+ : nd)
+  for (int c = 0; c < kTile; ++c) nd += st.dn[base + c];
+  any_blend = hit != 0;
+  n_done = nd;
+}
+
 // Backward state of a tile's pixels: upstream gradients, saved totals, T and R.
 template <typename T>
 struct BwdTile {
@@ -315,6 +337,8 @@ std::vector<torch::Tensor> forward_impl(const torch::Tensor& transmats, const to
   torch::Tensor m2 = torch::empty({H, W}, opt);
   std::vector<T> pair_wmax(P, T(0));
   std::vector<int32_t> pair_cnt(P, 0);
+  torch::Tensor pair_rows = torch::zeros({P}, opt_i);  // bit r: tile row r has a blended fragment
+  int32_t* o_prows = pair_rows.data_ptr<int32_t>();
 
   T* o_col = color.data_ptr<T>();
   T* o_alpha = alpha.data_ptr<T>();
@@ -364,16 +388,20 @@ std::vector<torch::Tensor> forward_impl(const torch::Tensor& transmats, const to
       const T col[3] = {cols[3 * g], cols[3 * g + 1], cols[3 * g + 2]};
       const T nrm[3] = {nrms[3 * g], nrms[3 * g + 1], nrms[3 * g + 2]};
       for (int c = 0; c < kTile; ++c) wmax_l[c] = cnt_l[c] = T(0);
+      int32_t rows_blended = 0;
       for (int32_t row = r0; row <= r1; ++row) {
         const int rl = row - tg.y0;
         if (row_done[rl]) continue;
         if (eval_row(M, mx, my, o, xs, T(row) + T(0.5), near_z, c_lo, c_hi, fr) == 0) continue;
         const int base = rl * kTile;
+        bool blended;
+        T nd;
         fwd_row(fr, base, col, nrm, pos, near_z, far_z, st, wmax_l, cnt_l);
-        T nd = T(0);
-        for (int c = 0; c < kTile; ++c) nd += st.dn[base + c];
+        row_counts(st, base, pos, blended, nd);
+        if (blended) rows_blended |= int32_t(1) << rl;
         if (nd == T(kTile)) row_done[rl] = true, ++n_rows_done;
       }
+      o_prows[pos] = rows_blended;
       T wm = T(0), cn = T(0);
       for (int c = 0; c < kTile; ++c) wm = std::max(wm, wmax_l[c]), cn += cnt_l[c];
       pair_wmax[pos] = wm;
@@ -418,7 +446,8 @@ std::vector<torch::Tensor> forward_impl(const torch::Tensor& transmats, const to
     o_wmax[i] = wm;
     o_npix[i] = c;
   }
-  return {color, alpha, dsum, median, normal, dist, count, max_weight, n_pixels, t_final, last, med_pos, m1, m2};
+  return {color, alpha, dsum, median, normal, dist, count, max_weight, n_pixels, t_final, last, med_pos, m1, m2,
+          pair_rows};
 }
 
 std::vector<torch::Tensor> forward(torch::Tensor transmats, torch::Tensor colours, torch::Tensor opacities,
@@ -455,7 +484,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
                                          const torch::Tensor& g_alpha, const torch::Tensor& g_dsum,
                                          const torch::Tensor& g_median, const torch::Tensor& g_normal,
                                          const torch::Tensor& g_dist, int64_t W, int64_t H, double near_d,
-                                         double far_d) {
+                                         double far_d, const std::optional<torch::Tensor>& pair_rows) {
   using A = double;  // per-pair accumulators (cheap, and float32 sums lose little precision)
   const int64_t N = transmats.size(0);
   const T* Ms = transmats.data_ptr<T>();
@@ -485,6 +514,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
   const int64_t n_tiles = tiles_x * tiles_y;
   const int64_t P = tile_prims.size(0);
   std::vector<A> pair_grad(size_t(P) * kGrad, A(0));
+  const int32_t* i_prows = pair_rows ? pair_rows->data_ptr<int32_t>() : nullptr;
   const int nthreads = dpges::kernel_threads();
 
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nthreads) if (n_tiles > 1)
@@ -523,6 +553,8 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
       row_last[row] = std::max(row_last[row], bs.lastp[p]);
     }
     for (int32_t pos = pos_max; pos >= to[t]; --pos) {
+      const int32_t rows = i_prows ? i_prows[pos] : ~int32_t(0);
+      if (rows == 0) continue;  // nothing blended: its pair_grad stays 0
       const int32_t gi = tp[pos];
       const int32_t* b = bx + 4 * gi;
       const int c_lo = std::max(b[0], tg.x0) - tg.x0, c_hi = std::min(b[1], tg.x0 + tg.w - 1) - tg.x0;
@@ -536,7 +568,7 @@ std::vector<torch::Tensor> backward_impl(const torch::Tensor& transmats, const t
       for (int q = 0; q < kGrad; ++q)
         for (int c = 0; c < kTile; ++c) acc_l[q][c] = T(0);
       for (int32_t row = r0; row <= r1; ++row) {
-        if (pos > row_last[row - tg.y0]) continue;
+        if (pos > row_last[row - tg.y0] || !((rows >> (row - tg.y0)) & 1)) continue;
         const T y = T(row) + T(0.5);
         if (eval_row(Mg, mx, my, o, xs, y, near_z, c_lo, c_hi, fr) == 0) continue;
         const int base = (row - tg.y0) * kTile;
@@ -583,7 +615,7 @@ std::vector<torch::Tensor> backward(torch::Tensor transmats, torch::Tensor colou
                                     torch::Tensor last, torch::Tensor med_pos, torch::Tensor m1, torch::Tensor m2,
                                     torch::Tensor g_color, torch::Tensor g_alpha, torch::Tensor g_dsum,
                                     torch::Tensor g_median, torch::Tensor g_normal, torch::Tensor g_dist, int64_t W,
-                                    int64_t H, double near_z, double far_z) {
+                                    int64_t H, double near_z, double far_z, std::optional<torch::Tensor> pair_rows) {
   for (auto& pr : std::vector<std::pair<const torch::Tensor*, const char*>>{
            {&transmats, "transmats"}, {&colours, "colours"},   {&opacities, "opacities"}, {&means2d, "means2d"},
            {&normals, "normals"},     {&background, "background"}, {&boxes, "boxes"},   {&tile_off, "tile_off"},
@@ -592,14 +624,19 @@ std::vector<torch::Tensor> backward(torch::Tensor transmats, torch::Tensor colou
            {&g_color, "g_color"},     {&g_alpha, "g_alpha"},   {&g_dsum, "g_dsum"},       {&g_median, "g_median"},
            {&g_normal, "g_normal"},   {&g_dist, "g_dist"}})
     check_cpu_contig(*pr.first, pr.second);
+  if (pair_rows) {
+    check_cpu_contig(*pair_rows, "pair_rows");
+    TORCH_CHECK(pair_rows->scalar_type() == torch::kInt32 && pair_rows->numel() == tile_prims.numel(),
+                "pair_rows must be the forward's int32 (pairs,) output");
+  }
   if (transmats.scalar_type() == torch::kDouble)
     return backward_impl<double>(transmats, colours, opacities, means2d, normals, background, boxes, tile_off,
                                  tile_prims, prim_off, prim_pairs, t_final, last, med_pos, m1, m2, g_color, g_alpha,
-                                 g_dsum, g_median, g_normal, g_dist, W, H, near_z, far_z);
+                                 g_dsum, g_median, g_normal, g_dist, W, H, near_z, far_z, pair_rows);
   TORCH_CHECK(transmats.scalar_type() == torch::kFloat, "raster2dgs: float32 or float64 only");
   return backward_impl<float>(transmats, colours, opacities, means2d, normals, background, boxes, tile_off,
                               tile_prims, prim_off, prim_pairs, t_final, last, med_pos, m1, m2, g_color, g_alpha,
-                              g_dsum, g_median, g_normal, g_dist, W, H, near_z, far_z);
+                              g_dsum, g_median, g_normal, g_dist, W, H, near_z, far_z, pair_rows);
 }
 
 }  // namespace
@@ -609,6 +646,12 @@ std::vector<torch::Tensor> backward(torch::Tensor transmats, torch::Tensor colou
 TORCH_LIBRARY(dpges_raster2dgs, m) {
   DPGES_THREAD_OPS(m);
   m.def("bin", &bin);            // integer pixel boxes and per-tile sorted primitive lists
-  m.def("forward", &forward);    // 2DGS forward
-  m.def("backward", &backward);  // 2DGS backward
+  m.def("forward", &forward);    // 2DGS forward (last output: pair_rows, for the backward)
+  // 2DGS backward; pair_rows (the forward's last output) is optional: without it every row is evaluated
+  m.def("backward(Tensor transmats, Tensor colours, Tensor opacities, Tensor means2d, Tensor normals, "
+        "Tensor background, Tensor boxes, Tensor tile_off, Tensor tile_prims, Tensor prim_off, Tensor prim_pairs, "
+        "Tensor t_final, Tensor last, Tensor med_pos, Tensor m1, Tensor m2, Tensor g_color, Tensor g_alpha, "
+        "Tensor g_dsum, Tensor g_median, Tensor g_normal, Tensor g_dist, int W, int H, float near_z, float far_z, "
+        "Tensor? pair_rows=None) -> Tensor[]",
+        &backward);
 }

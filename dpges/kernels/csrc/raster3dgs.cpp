@@ -22,6 +22,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <optional>
 #include <vector>
 
 #include "depth_sort.h"
@@ -156,7 +157,7 @@ inline void row_range(const Rec<T>& g, int y0, int ny, int& r0, int& r1) {
 template <typename T>
 void forward_impl(const T* means2d, const T* conics, const T* opac, const T* colours, const T* depths,
                   const T* radii, const Binning& bn, int W, int H, T* out_color, T* out_depth, T* out_T,
-                  int32_t* out_last, T* pair_maxw, int32_t* pair_cnt) {
+                  int32_t* out_last, T* pair_maxw, int32_t* pair_cnt, int32_t* pair_rows) {
   const int ntx = (W + kTile - 1) / kTile, nty = (H + kTile - 1) / kTile;
   const int64_t ntiles = int64_t(ntx) * nty;
   const int64_t* toff = bn.tile_offsets.data_ptr<int64_t>();
@@ -189,10 +190,12 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* col
         int r0, r1;
         row_range(g, y0, ny, r0, r1);
         T maxw = T(0), cnt = T(0);
+        int32_t rows_blended = 0;
         const int32_t kk = int32_t(k);
         for (int row = r0; row <= r1; ++row) {
           const T dy = (T(y0 + row) + T(0.5)) - g.my;
           if (!(std::fabs(dy) <= g.r)) continue;
+          const T cnt_before = cnt;
           T* Trr = Tr + row * kTile;
           T* aRr = aR + row * kTile;
           T* aGr = aG + row * kTile;
@@ -222,9 +225,11 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* col
             maxw = std::max(maxw, w);
             cnt += blend ? T(1) : T(0);
           }
+          if (cnt > cnt_before) rows_blended |= int32_t(1) << row;
         }
         pair_maxw[off + k] = maxw;
         pair_cnt[off + k] = int32_t(cnt);
+        pair_rows[off + k] = rows_blended;
         if ((k & 31) == 31) {  // stop the tile once every pixel has terminated
           T nd = T(0);
           for (int p = 0; p < kPix; ++p) nd += done[p];
@@ -249,7 +254,8 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* col
 template <typename T>
 void backward_impl(const T* means2d, const T* conics, const T* opac, const T* colours, const T* depths,
                    const T* radii, const int64_t* toff, const int32_t* tid, int W, int H, const T* T_final,
-                   const int32_t* last_in, const T* g_color, const T* g_depth, const T* g_T, T* pair_grad) {
+                   const int32_t* last_in, const T* g_color, const T* g_depth, const T* g_T, const int32_t* pair_rows,
+                   T* pair_grad) {
   const int ntx = (W + kTile - 1) / kTile, nty = (H + kTile - 1) / kTile;
   const int64_t ntiles = int64_t(ntx) * nty;
   // Never more threads than tiles: waking idle OpenMP threads costs more than a tiny image.
@@ -293,11 +299,15 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* co
       gather_tile(rec, tid + off, int64_t(kmax) + 1, means2d, conics, opac, colours, depths, radii);
 
       for (int32_t k = kmax; k >= 0; --k) {
+        // Rows where the forward blended nothing of pair k add exact zeros (see pair_rows).
+        const int32_t rows = pair_rows ? pair_rows[off + k] : ~int32_t(0);
+        if (rows == 0) continue;  // its pair_grad stays 0
         const Rec<T> g = rec[k];
         int r0, r1;
         row_range(g, y0, ny, r0, r1);
         T s_mx = 0, s_my = 0, s_a = 0, s_b = 0, s_c = 0, s_o = 0, s_cr = 0, s_cg = 0, s_cb = 0, s_d = 0;
         for (int row = r0; row <= r1; ++row) {
+          if (!((rows >> row) & 1)) continue;
           const T dy = (T(y0 + row) + T(0.5)) - g.my;
           if (!(std::fabs(dy) <= g.r)) continue;
           T* Trr = Tr + row * kTile;
@@ -363,7 +373,11 @@ void check_cpu_contig(const at::Tensor& t, const char* name) {
 }
 
 // Returns {color_fg (H,W,3), depth (H,W), T_final (H,W), last (H,W) int32, max_weight (M),
-//          count (M) int32, tile_offsets, tile_ids, g_offsets, g_slots}.
+//          count (M) int32, tile_offsets, tile_ids, g_offsets, g_slots, pair_rows (P) int32}.
+// pair_rows: per (tile, Gaussian) pair, bit r set iff tile row r has a pixel where the Gaussian
+// was blended.  Only blended fragments have a gradient (at or before a pixel's last blended
+// position a contributing fragment is blended), so the backward skips the other rows and pairs:
+// it adds exact zeros there, and the gradients are bit-identical to evaluating everything.
 std::vector<at::Tensor> raster3dgs_forward(const at::Tensor& means2d, const at::Tensor& conics,
                                            const at::Tensor& opacities, const at::Tensor& colours,
                                            const at::Tensor& depths, const at::Tensor& radii,
@@ -385,6 +399,7 @@ std::vector<at::Tensor> raster3dgs_forward(const at::Tensor& means2d, const at::
   at::Tensor maxw = torch::zeros({M}, fopt);
   at::Tensor count = torch::zeros({M}, fopt.dtype(torch::kInt32));
   Binning bn;
+  at::Tensor prows;
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "raster3dgs_forward", [&] {
     using T = scalar_t;
     const T* m2 = means2d.data_ptr<T>();
@@ -395,9 +410,10 @@ std::vector<at::Tensor> raster3dgs_forward(const at::Tensor& means2d, const at::
     const int64_t P = bn.tile_ids.numel();
     at::Tensor pmax = torch::zeros({P}, fopt);
     at::Tensor pcnt = torch::zeros({P}, fopt.dtype(torch::kInt32));
+    prows = torch::zeros({P}, fopt.dtype(torch::kInt32));
     forward_impl<T>(m2, conics.data_ptr<T>(), op, colours.data_ptr<T>(), dp, rp, bn, W, H, color.data_ptr<T>(),
                     depth.data_ptr<T>(), Tfin.data_ptr<T>(), last.data_ptr<int32_t>(), pmax.data_ptr<T>(),
-                    pcnt.data_ptr<int32_t>());
+                    pcnt.data_ptr<int32_t>(), prows.data_ptr<int32_t>());
     const int64_t* goff = bn.g_offsets.data_ptr<int64_t>();
     const int64_t* gs = bn.g_slots.data_ptr<int64_t>();
     const T* pm = pmax.data_ptr<T>();
@@ -417,7 +433,7 @@ std::vector<at::Tensor> raster3dgs_forward(const at::Tensor& means2d, const at::
       }
     });
   });
-  return {color, depth, Tfin, last, maxw, count, bn.tile_offsets, bn.tile_ids, bn.g_offsets, bn.g_slots};
+  return {color, depth, Tfin, last, maxw, count, bn.tile_offsets, bn.tile_ids, bn.g_offsets, bn.g_slots, prows};
 }
 
 // Returns {d_means2d (M,2), d_conics (M,3), d_opacities (M), d_colours (M,3), d_depths (M)}.
@@ -428,7 +444,8 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
                                             const at::Tensor& tile_offsets, const at::Tensor& tile_ids,
                                             const at::Tensor& g_offsets, const at::Tensor& g_slots,
                                             const at::Tensor& grad_color, const at::Tensor& grad_depth,
-                                            const at::Tensor& grad_T) {
+                                            const at::Tensor& grad_T,
+                                            const std::optional<at::Tensor>& pair_rows) {
   for (auto& pr :
        {std::make_pair(&means2d, "means2d"), std::make_pair(&conics, "conics"),
         std::make_pair(&opacities, "opacities"), std::make_pair(&colours, "colours"),
@@ -447,6 +464,12 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
   at::Tensor d_c = torch::zeros({M, 3}, fopt);
   at::Tensor d_d = torch::zeros({M}, fopt);
   const int64_t P = tile_ids.numel();
+  if (pair_rows) {
+    check_cpu_contig(*pair_rows, "pair_rows");
+    TORCH_CHECK(pair_rows->scalar_type() == at::kInt && pair_rows->numel() == P,
+                "pair_rows must be the forward's int32 (pairs,) output");
+  }
+  const int32_t* prows = pair_rows ? pair_rows->data_ptr<int32_t>() : nullptr;
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "raster3dgs_backward", [&] {
     using T = scalar_t;
     at::Tensor pgrad = torch::zeros({P, kGrad}, fopt);
@@ -454,7 +477,7 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
                      colours.data_ptr<T>(), depths.data_ptr<T>(), radii.data_ptr<T>(),
                      tile_offsets.data_ptr<int64_t>(), tile_ids.data_ptr<int32_t>(), W, H, T_final.data_ptr<T>(),
                      last.data_ptr<int32_t>(), grad_color.data_ptr<T>(), grad_depth.data_ptr<T>(),
-                     grad_T.data_ptr<T>(), pgrad.data_ptr<T>());
+                     grad_T.data_ptr<T>(), prows, pgrad.data_ptr<T>());
     const int64_t* goff = g_offsets.data_ptr<int64_t>();
     const int64_t* gs = g_slots.data_ptr<int64_t>();
     const T* pg = pgrad.data_ptr<T>();
@@ -493,5 +516,11 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
 TORCH_LIBRARY(dpges_raster3dgs, m) {
   DPGES_THREAD_OPS(m);
   m.def("forward", &raster3dgs_forward);    // sorted 3DGS forward
-  m.def("backward", &raster3dgs_backward);  // sorted 3DGS backward
+  // sorted 3DGS backward; pair_rows (the forward's last output) is optional: without it every row
+  // of every pair is evaluated (same result)
+  m.def("backward(Tensor means2d, Tensor conics, Tensor opacities, Tensor colours, Tensor depths, Tensor radii, "
+        "int width, int height, Tensor T_final, Tensor last, Tensor tile_offsets, Tensor tile_ids, "
+        "Tensor g_offsets, Tensor g_slots, Tensor grad_color, Tensor grad_depth, Tensor grad_T, "
+        "Tensor? pair_rows=None) -> Tensor[]",
+        &raster3dgs_backward);
 }
