@@ -8,7 +8,10 @@ parts and the machine's drift blur a kernel change of 10-30 %.  This script isol
    (``torch.ops.dpges_*``): the real primitive counts, screen sizes and gradients.
 2. ``time``: loads the kernels of the tree it runs from and times every captured call
    (fastest of ``--reps`` calls, one kernel thread by default: the work is deterministic, so the
-   minimum is the time least disturbed by other processes).
+   minimum is the time least disturbed by other processes).  Where the tree's backward takes a
+   hand-over from its forward that the capture lacks (``pair_rows`` of the sorted rasterizers),
+   the tree's own forward on the captured arguments supplies it, so that the backward is timed
+   as training runs it.
 3. ``compare OLD NEW``: runs ``time`` from each tree (``PYTHONPATH`` and a separate
    ``DPGES_BUILD_DIR`` per tree), alternating OLD, NEW, NEW, OLD, ... ``--rounds`` times, and
    prints per call the fastest over rounds and the ratio OLD / NEW.  Alternating keeps the ratio
@@ -100,6 +103,7 @@ def time_ops(inputs: Path, reps: int, threads: int) -> dict:
             for key, args in sorted(entry["calls"].items()):
                 ext, op = key.split("#")[0].split(".")
                 fn = getattr(_load(ext), op)
+                args = _with_handover(fn, key, args, entry["calls"], _load(ext))
                 fn(*args)  # warm-up
                 ts = []
                 for _ in range(reps):
@@ -108,6 +112,24 @@ def time_ops(inputs: Path, reps: int, threads: int) -> dict:
                     ts.append(time.perf_counter() - t0)
                 res[f"{stage} {key}"] = 1000.0 * min(ts)
     return res
+
+
+#: optional backward arguments that a tree's forward hands over (its last output), by name
+HANDOVER_ARGS = ("pair_rows",)
+
+
+def _with_handover(fn, key: str, args: list, calls: dict, ns) -> list:
+    """``args`` of a captured backward call, plus the hand-over of this tree's own forward where
+    its backward accepts one the capture lacks (a capture made before the hand-over existed, or
+    by the other tree): the backward is then timed as training runs it.  Other calls unchanged."""
+    op, k = key.split(".", 1)[1].split("#")
+    names = [a.name for a in fn.default._schema.arguments]
+    extra = names[len(args):]
+    fwd_key = key.split(".")[0] + "." + op.replace("backward", "forward") + "#" + k
+    if not extra or extra[0] not in HANDOVER_ARGS or fwd_key not in calls or "backward" not in op:
+        return args
+    outs = getattr(ns, op.replace("backward", "forward"))(*calls[fwd_key])
+    return [*args, outs[-1]]
 
 
 def _load(ext: str):
