@@ -622,16 +622,17 @@ def test_cpp_deterministic_across_thread_counts():
             assert torch.equal(g0[k], g[k]), k
 
 
-def test_cpp_backward_row_skipping_is_exact():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cpp_backward_row_skipping_is_exact(dtype):
     """The forward's per-pair row mask (pair_rows) lets the backward skip the rows and pairs with
     no blended fragment: the gradients are bitwise those of evaluating every row, the mask marks
-    exactly the primitives that were blended somewhere, and it does skip work on a scene with
-    early termination."""
+    exactly the primitives that were blended somewhere, only rows of the pair's box, and it does
+    skip whole pairs and single rows of a scene with early termination."""
     from dpges.kernels._build import EXTENSIONS, load_extension
 
     ext = load_extension("dpges_raster2dgs", EXTENSIONS["dpges_raster2dgs"])
-    W, H = 48, 40
-    sc = make_scene(W, H, 400, seed=5, dtype=torch.float32, opacity=(0.5, 0.99))
+    W, H = 50, 40  # partial tiles in both directions
+    sc = make_scene(W, H, 400, seed=5, dtype=dtype, opacity=(0.5, 0.99))
     half = _half_extents(sc["radii"], CUTOFF).contiguous()
     bins = ext.bin(sc["means2d"].contiguous(), half, sc["depths"].contiguous(), sc["valid"].contiguous(), W, H)
     args = [sc["transmats"].reshape(-1, 9).contiguous()] + [
@@ -639,13 +640,26 @@ def test_cpp_backward_row_skipping_is_exact():
     outs = ext.forward(*args, *bins, W, H, NEAR, FAR)
     n_pixels, saved, rows = outs[8], outs[9:14], outs[14]
     g = torch.Generator().manual_seed(0)
-    gs = [torch.randn(s, generator=g) for s in ((H, W, 3), (H, W), (H, W), (H, W), (H, W, 3), (H, W))]
+    gs = [torch.randn(s, generator=g, dtype=dtype) for s in ((H, W, 3), (H, W), (H, W), (H, W), (H, W, 3), (H, W))]
     full = ext.backward(*args, *bins, *saved, *gs, W, H, NEAR, FAR)
     skip = ext.backward(*args, *bins, *saved, *gs, W, H, NEAR, FAR, rows)
     for a, b in zip(full, skip):
-        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
-    assert bool((rows == 0).any()) and bool((rows != 0).any())
+        assert torch.equal(a.view(torch.uint8), b.view(torch.uint8))
     prim_off, prim_pairs = bins[3].tolist(), bins[4]
     blended = torch.tensor([bool((rows[prim_pairs[prim_off[i]:prim_off[i + 1]].long()] != 0).any())
                             for i in range(len(prim_off) - 1)])
     assert torch.equal(blended, n_pixels > 0)
+    # Set bits lie in the rows of the pair's box inside its tile; some pairs keep none, and some
+    # blended pairs skip rows of their box (occluded there).
+    boxes, tile_off, tile_prims = bins[0].tolist(), bins[1].tolist(), bins[2].tolist()
+    tiles_x = (W + 15) // 16
+    partial = 0
+    for t in range(len(tile_off) - 1):
+        ty0 = (t // tiles_x) * 16
+        for pos in range(tile_off[t], tile_off[t + 1]):
+            _, _, y0, y1 = boxes[tile_prims[pos]]
+            span = sum(1 << (r - ty0) for r in range(max(y0, ty0), min(y1, ty0 + 15, H - 1) + 1))
+            m = int(rows[pos])
+            assert m & ~span == 0, (t, pos)
+            partial += int(m != 0 and m != span)
+    assert bool((rows == 0).any()) and partial > 0

@@ -410,25 +410,42 @@ def test_with_projection_cpp_matches_reference():
         assert_rel(grads["cpp"][k], grads["torch"][k], 1e-10, f"grad {k}")
 
 
-def test_cpp_backward_row_skipping_is_exact():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cpp_backward_row_skipping_is_exact(dtype):
     """The forward's per-pair row mask (pair_rows) lets the backward skip the rows and pairs where
     nothing was blended: the gradients are bitwise those of evaluating every row, the mask marks
-    exactly the Gaussians blended somewhere, and it skips work behind saturated pixels."""
+    exactly the Gaussians blended somewhere, only rows the Gaussian's box reaches, and it skips
+    whole pairs and single rows behind saturated pixels."""
     from dpges.kernels._build import EXTENSIONS, load_extension
 
     ext = load_extension("dpges_raster3dgs", EXTENSIONS["dpges_raster3dgs"])
     W, H = 50, 40
-    sc = saturating_scene(W, H, 300, seed=3, dtype=torch.float32)
+    sc = saturating_scene(W, H, 300, seed=3, dtype=dtype)
     args = [sc[k].contiguous() for k in ("means2d", "conics", "opacities", "colours", "depths", "radii")]
     outs = ext.forward(*args, sc["valid"], W, H)
     t_final, last, n_pixels, binning, rows = outs[2], outs[3], outs[5], outs[6:10], outs[10]
     g = torch.Generator().manual_seed(0)
-    gs = [torch.randn(s, generator=g) for s in ((H, W, 3), (H, W), (H, W))]
+    gs = [torch.randn(s, generator=g, dtype=dtype) for s in ((H, W, 3), (H, W), (H, W))]
     full = ext.backward(*args, W, H, t_final, last, *binning, *gs)
     skip = ext.backward(*args, W, H, t_final, last, *binning, *gs, rows)
     for a, b in zip(full, skip):
-        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
-    assert bool((rows == 0).any()) and bool((rows != 0).any())
+        assert torch.equal(a.view(torch.uint8), b.view(torch.uint8))
     g_off, g_slots = binning[2].tolist(), binning[3]
     blended = torch.tensor([bool((rows[g_slots[g_off[i]:g_off[i + 1]]] != 0).any()) for i in range(len(g_off) - 1)])
     assert torch.equal(blended, n_pixels > 0)
+    # Set bits lie in rows whose pixel centres are within the Gaussian's radius; some pairs keep
+    # none, and some blended pairs skip such rows (occluded there).
+    t_off, t_ids = binning[0].tolist(), binning[1].tolist()
+    my, rad = sc["means2d"][:, 1].double().tolist(), sc["radii"].double().tolist()
+    tiles_x = (W + 15) // 16
+    partial = 0
+    for t in range(len(t_off) - 1):
+        ty0 = (t // tiles_x) * 16
+        for k in range(t_off[t], t_off[t + 1]):
+            g = t_ids[k]
+            near = [r for r in range(16) if ty0 + r < H and abs(ty0 + r + 0.5 - my[g]) <= rad[g] + 1e-3]
+            span = sum(1 << r for r in near)
+            m = int(rows[k])
+            assert m & ~span == 0, (t, k)
+            partial += int(m != 0 and m != span)
+    assert bool((rows == 0).any()) and partial > 0

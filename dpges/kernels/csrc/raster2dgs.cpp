@@ -642,7 +642,8 @@ std::vector<torch::Tensor> backward(torch::Tensor transmats, torch::Tensor colou
 }  // namespace
 
 // dpges sorted 2DGS rasterizer (CPU, OpenMP).
-// Called as torch.ops.dpges_raster2dgs.<op>(...) (positional arguments; schemas inferred from the C++ types).
+// Called as torch.ops.dpges_raster2dgs.<op>(...) (positional arguments; schemas inferred from the C++ types,
+// except backward's, written out for its optional pair_rows).
 TORCH_LIBRARY(dpges_raster2dgs, m) {
   DPGES_THREAD_OPS(m);
   m.def("bin", &bin);            // integer pixel boxes and per-tile sorted primitive lists

@@ -512,10 +512,11 @@ std::vector<at::Tensor> raster3dgs_backward(const at::Tensor& means2d, const at:
 }  // namespace
 
 // dpges sorted 3DGS rasterizer (stage B), CPU/OpenMP.
-// Called as torch.ops.dpges_raster3dgs.<op>(...) (positional arguments; schemas inferred from the C++ types).
+// Called as torch.ops.dpges_raster3dgs.<op>(...) (positional arguments; schemas inferred from the C++ types,
+// except backward's, written out for its optional pair_rows).
 TORCH_LIBRARY(dpges_raster3dgs, m) {
   DPGES_THREAD_OPS(m);
-  m.def("forward", &raster3dgs_forward);    // sorted 3DGS forward
+  m.def("forward", &raster3dgs_forward);    // sorted 3DGS forward (last output: pair_rows, for the backward)
   // sorted 3DGS backward; pair_rows (the forward's last output) is optional: without it every row
   // of every pair is evaluated (same result)
   m.def("backward(Tensor means2d, Tensor conics, Tensor opacities, Tensor colours, Tensor depths, Tensor radii, "
