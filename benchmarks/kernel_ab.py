@@ -118,12 +118,19 @@ def time_ops(inputs: Path, reps: int, threads: int) -> dict:
 HANDOVER_ARGS = ("pair_rows",)
 
 
+#: backwards that take a hand-over as their last, optional argument (from 21986a2 on)
+HANDOVER_OPS = ("dpges_raster2dgs.backward", "dpges_raster3dgs.backward")
+
+
 def _with_handover(fn, key: str, args: list, calls: dict, ns) -> list:
     """``args`` of a captured backward call, plus the hand-over of this tree's own forward where
     its backward accepts one the capture lacks (a capture made before the hand-over existed, or
-    by the other tree): the backward is then timed as training runs it.  Other calls unchanged."""
+    by the other tree): the backward is then timed as training runs it.  A capture that carries a
+    hand-over this tree's backward does not know (an older tree) loses it.  Other calls unchanged."""
     op, k = key.split(".", 1)[1].split("#")
     names = [a.name for a in fn.default._schema.arguments]
+    if key.split("#")[0] in HANDOVER_OPS and len(args) == len(names) + 1:
+        return list(args[:-1])
     extra = names[len(args):]
     fwd_key = key.split(".")[0] + "." + op.replace("backward", "forward") + "#" + k
     if not extra or extra[0] not in HANDOVER_ARGS or fwd_key not in calls or "backward" not in op:
