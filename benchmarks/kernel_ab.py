@@ -114,28 +114,26 @@ def time_ops(inputs: Path, reps: int, threads: int) -> dict:
     return res
 
 
-#: optional backward arguments that a tree's forward hands over (its last output), by name
-HANDOVER_ARGS = ("pair_rows",)
-
-
-#: backwards that take a hand-over as their last, optional argument (from 21986a2 on)
-HANDOVER_OPS = ("dpges_raster2dgs.backward", "dpges_raster3dgs.backward")
+#: backwards whose last, optional argument is their forward's last output (from 21986a2 on)
+HANDOVER_OPS = {"dpges_raster2dgs.backward": "pair_rows", "dpges_raster3dgs.backward": "pair_rows"}
 
 
 def _with_handover(fn, key: str, args: list, calls: dict, ns) -> list:
-    """``args`` of a captured backward call, plus the hand-over of this tree's own forward where
-    its backward accepts one the capture lacks (a capture made before the hand-over existed, or
-    by the other tree): the backward is then timed as training runs it.  A capture that carries a
-    hand-over this tree's backward does not know (an older tree) loses it.  Other calls unchanged."""
-    op, k = key.split(".", 1)[1].split("#")
-    names = [a.name for a in fn.default._schema.arguments]
-    if key.split("#")[0] in HANDOVER_OPS and len(args) == len(names) + 1:
-        return list(args[:-1])
-    extra = names[len(args):]
-    fwd_key = key.split(".")[0] + "." + op.replace("backward", "forward") + "#" + k
-    if not extra or extra[0] not in HANDOVER_ARGS or fwd_key not in calls or "backward" not in op:
+    """``args`` of a captured backward call, matched to this tree's backward: the hand-over of the
+    tree's own forward is appended where its backward takes one the capture lacks (a capture made
+    before the hand-over existed), and dropped where the capture has one this tree's backward does
+    not take (an older tree), so that the backward is timed as training runs it.  Other calls
+    unchanged."""
+    op_key, k = key.split("#")
+    if op_key not in HANDOVER_OPS:
         return args
-    outs = getattr(ns, op.replace("backward", "forward"))(*calls[fwd_key])
+    names = [a.name for a in fn.default._schema.arguments]
+    if len(args) == len(names) + 1:
+        return list(args[:-1])
+    fwd_key = op_key.replace("backward", "forward") + "#" + k
+    if names[len(args):] != [HANDOVER_OPS[op_key]] or fwd_key not in calls:
+        return args
+    outs = ns.forward(*calls[fwd_key])
     return [*args, outs[-1]]
 
 
