@@ -109,6 +109,29 @@ def test_param_store_append_keep_reset_and_roundtrip(tmp_path):
     assert back.get_lr("g.opacity") == pytest.approx(0.2)
 
 
+def test_param_store_step_same_bits_at_any_thread_count():
+    """The Adam step runs on the kernels' threads inside kernel_threads (torch_on_kernel_threads);
+    the update is elementwise, so 1 and 2 threads give bitwise the same parameters, and torch's
+    own thread count is back to 1 after the step."""
+    from dpges.kernels._build import kernel_threads
+
+    results = []
+    for n in (1, 2):
+        g = torch.Generator().manual_seed(0)
+        store = ParamStore({"g.means": torch.randn(50_001, 3, generator=g), "g.sh": torch.randn(4097, 4, 3, generator=g)},
+                           {"g.means": 1e-2, "g.sh": 3e-3})
+        with kernel_threads(n):
+            for _ in range(3):
+                for name in ("g.means", "g.sh"):
+                    store[name].grad = torch.randn(store[name].shape, generator=g)
+                store.step()
+                assert torch.get_num_threads() == 1
+        results.append([store[k].detach().clone() for k in ("g.means", "g.sh")])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+    assert not torch.equal(results[0][0], torch.randn(50_001, 3, generator=torch.Generator().manual_seed(0)))
+
+
 def test_checkpoint_atomic_and_errors(tmp_path):
     p = tmp_path / "ckpt.pt"
     save_checkpoint(p, {"a": torch.arange(3)})

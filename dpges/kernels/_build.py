@@ -163,6 +163,24 @@ def kernel_threads(n: int):
         torch.set_num_threads(before)
 
 
+@contextlib.contextmanager
+def torch_on_kernel_threads():
+    """Inside :func:`kernel_threads`, let torch's own ops use the kernels' threads for a block of
+    large elementwise work (the fused Adam step over every parameter: 0.70 -> 0.43 ms per
+    iteration at 2 threads on lego's stage C, benchmarks/README.md); a no-op outside it.  Torch's
+    elementwise kernels split the elements between threads, so the bits do not change."""
+    n = _kernel_threads
+    before = torch.get_num_threads()
+    if n is None or n <= before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _set_kernel_threads(n: int | None) -> None:
     global _kernel_threads
     with _lock:  # with load_extension's registration: an extension loading meanwhile gets n too

@@ -13,6 +13,8 @@ from typing import Iterable
 
 import torch
 
+from dpges.kernels._build import torch_on_kernel_threads
+
 
 class ParamStore:
     """A dict of trainable tensors, one Adam group each.
@@ -72,7 +74,8 @@ class ParamStore:
 
     def step(self) -> None:
         if self.optimizer is not None:
-            self.optimizer.step()
+            with torch_on_kernel_threads():  # one large elementwise pass: worth the second thread
+                self.optimizer.step()
 
     # -- resizing ---------------------------------------------------------------------------
     def _replace(self, name: str, new: torch.Tensor, state_fn) -> None:
