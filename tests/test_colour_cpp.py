@@ -2,7 +2,9 @@
 
 Outputs and every gradient (sh, sb, view direction -> means) for degrees 0..3, with and without
 the clamp, in float64 (~1e-12) and float32 (1e-5 relative); a gradcheck of the compiled op in
-float64 away from the kinks; large-exponent and linear-softplus branches; thread independence.
+float64 away from the kinks; large-exponent and linear-softplus branches; thread independence;
+colour_at (directions and split SH inside the kernel) against the torch composition, with
+finite differences of both.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from torch.autograd import gradcheck
 
 from dpges.kernels._build import load_extension
 from dpges.kernels._colour_cpp import EXT
-from dpges.kernels.colour import eval_sh, sb_colour, sh_colour, view_dirs
+from dpges.kernels.colour import colour_at, eval_sh, sb_colour, sh_colour, view_dirs
 
 F64 = torch.float64
 
@@ -137,3 +139,79 @@ def test_a_primitives_colour_does_not_depend_on_its_batch(dtype):
         assert torch.equal(out, full[0][lo:hi]), (lo, hi)
         for a, b in zip(grads, full[1:]):
             assert torch.equal(a, b[lo:hi]), (lo, hi)
+
+
+# ---- colour_at: view directions and split SH inside the kernel -----------------------------------
+
+@pytest.mark.parametrize("dtype,tol", [(F64, 1e-12), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("layout,degree,model", [("split", 3, "sh"), ("split", 1, "sh"), ("whole", 2, "sh"),
+                                                  ("dc", 0, "sh"), ("dc", 0, "sb"), ("split", 2, "sb")])
+def test_colour_at_matches_reference(dtype, tol, layout, degree, model):
+    """colour_at's kernel against the torch composition cat + view_dirs + sh/sb_colour: outputs
+    and the gradients of means (through the direction), sh_dc, sh_rest and sb."""
+    sh, sb, means, campos = _inputs(300, 16, dtype, seed=11 + degree)
+    sh = sh.detach()
+    if layout == "split":
+        dc, rest = sh[:, :1].clone().requires_grad_(True), sh[:, 1:].clone().requires_grad_(True)
+    elif layout == "whole":
+        dc, rest = sh.clone().requires_grad_(True), None
+    else:
+        dc, rest = sh[:, :1].clone().requires_grad_(True), None
+    lobes = sb if model == "sb" else None
+    inputs = [t for t in (means, dc, rest, lobes) if t is not None]
+    res = {be: _run(lambda: colour_at(means, campos, dc, rest, degree, sb=lobes, backend=be), inputs, seed=degree)
+           for be in ("torch", "cpp")}
+    for i, (a, b) in enumerate(zip(res["cpp"], res["torch"])):
+        assert a.shape == b.shape and a.dtype == dtype, i
+        assert _rel(a, b) < tol, (i, _rel(a, b))
+    if rest is not None and degree < 3:  # coefficients above the active degree get exact zeros
+        d_rest = res["cpp"][3]
+        assert d_rest.shape == rest.shape and (d_rest[:, (degree + 1) ** 2 - 1:] == 0).all()
+        assert (d_rest[:, : (degree + 1) ** 2 - 1] != 0).any()
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+def test_colour_at_gradcheck(backend):
+    """Finite differences in float64 of the kernel and of the reference itself (split SH, degree
+    3, and SB on a DC-only leaf), away from the clamp and lobe kinks."""
+    sh, sb, means, campos = _inputs(12, 16, F64, seed=21)
+    with torch.no_grad():
+        sh[:, 0] = sh[:, 0].abs() + 3.0  # every SH colour well above the clamp
+        sb[..., 5] = 0.0
+    dc, rest = sh[:, :1].detach().clone().requires_grad_(True), sh[:, 1:].detach().clone().requires_grad_(True)
+    assert gradcheck(lambda m, a, b: colour_at(m, campos, a, b, 3, backend=backend), (means, dc, rest))
+    with torch.no_grad():  # lobes that face every view direction (no max(0, .) kink)
+        dirs = view_dirs(means, campos)
+        th = torch.acos(dirs[:, 2].clamp(-1, 1))
+        ph = torch.atan2(dirs[:, 1], dirs[:, 0])
+        sb[..., 3] = th[:, None] + 0.05 * sb[..., 3]
+        sb[..., 4] = ph[:, None] + 0.05 * sb[..., 4]
+    assert gradcheck(lambda m, a, b: colour_at(m, campos, a, None, 0, sb=b, backend=backend), (means, dc, sb))
+
+
+def test_colour_at_refusals():
+    sh, _, means, campos = _inputs(10, 16, torch.float32, seed=3)
+    with pytest.raises(Exception, match="sh_dc"):  # with sh_rest the DC leaf holds one coefficient
+        colour_at(means, campos, sh, sh[:, 1:], 3, backend="cpp")
+    with pytest.raises(Exception, match="degree 3 needs 16"):
+        colour_at(means, campos, sh[:, :1], sh[:, 1:9], 3, backend="cpp")
+    with pytest.raises(Exception, match="SH degree"):
+        colour_at(means, campos, sh, None, 4, backend="cpp")
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_colour_at_lobe_stash_is_exact(ext, dtype):
+    """The backward that reuses the forward's spherical-beta lobe terms gives bitwise the
+    gradients of the one that evaluates them again, and the stash is only made when asked."""
+    sh, sb, means, campos = _inputs(333, 1, dtype, seed=8, lobes=3)
+    args = (means.detach(), campos, sh.detach(), means.new_empty(0), sb.detach())
+    g = torch.randn(333, 3, generator=torch.Generator().manual_seed(2)).to(dtype)
+    out, terms = ext.colour_at_forward(*args, 0, True, True)
+    out2, none = ext.colour_at_forward(*args, 0, True, False)
+    assert torch.equal(out, out2) and none.numel() == 0 and terms.numel() == 14 * 333 * 3
+    with_terms = ext.colour_at_backward(*args, 0, True, g, terms)
+    recomputed = ext.colour_at_backward(*args, 0, True, g, means.new_empty(0))
+    for a, b in zip(with_terms, recomputed):
+        assert torch.equal(a, b)
+    with pytest.raises(RuntimeError, match="stash"):
+        ext.colour_at_backward(*args, 0, True, g, terms[:-1])

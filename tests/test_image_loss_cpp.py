@@ -3,10 +3,13 @@
 Both values and the gradient in the render, in float64 (~1e-12) and float32 (1e-5 relative), on
 square, non-square and smaller-than-the-window images (the zero padding at every border); a
 gradcheck of the compiled op in float64 (the reference's own gradcheck is in test_metrics.py);
-bit-identical results at 1 and 2 threads; the layouts and arguments it refuses.
+bit-identical results at 1 and 2 threads; the layouts and arguments it refuses.  The same for
+stage A's normal consistency against the depth-derived normal (and a plane, where it is known).
 """
 
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
@@ -14,6 +17,7 @@ from torch.autograd import gradcheck
 
 from dpges.kernels._build import load_extension
 from dpges.kernels._image_loss_cpp import EXT
+from dpges.kernels.geometry import normal_consistency_from_depth
 from dpges.kernels.ssim import l1_ssim, ssim
 from dpges.train.losses import rgb_loss
 
@@ -107,3 +111,76 @@ def test_refusals():
     y = torch.rand(8, 8, 3, requires_grad=True)
     l1, s = l1_ssim(x, y)
     assert float(s) == pytest.approx(float(ssim(x, y)), abs=1e-7)
+
+
+# ---- normal consistency against the depth-derived normal (stage A's L_n) -------------------------
+
+def _normal_inputs(h, w, dtype, seed):
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+    depth = 3.0 + 0.4 * xs - 0.3 * ys + 0.2 * torch.sin(3 * xs * ys) + 0.01 * torch.randn(h, w, generator=g)
+    normal = torch.randn(h, w, 3, generator=g)
+    weight = torch.rand(h, w, generator=g)
+    ang = 0.4
+    V = torch.eye(4)
+    V[:3, :3] = torch.tensor([[math.cos(ang), 0.0, math.sin(ang)], [0.0, 1.0, 0.0], [-math.sin(ang), 0.0, math.cos(ang)]])
+    V[:3, 3] = torch.tensor([0.2, -0.1, 0.5])
+    K = torch.tensor([[1.1 * w, 0.0, 0.45 * w], [0.0, 1.2 * w, 0.55 * h], [0.0, 0.0, 1.0]])
+    return (depth.to(dtype).requires_grad_(True), normal.to(dtype).requires_grad_(True), weight.to(dtype),
+            V.to(dtype), K.to(dtype))
+
+
+@pytest.mark.parametrize("dtype,tol", [(F64, 1e-12), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("h,w", [(32, 32), (23, 41), (3, 3), (2, 7)])
+def test_compiled_normal_consistency_matches_reference(dtype, tol, h, w):
+    """The loss and its gradients in the normal and the depth, against depth_to_normal + the
+    weighted mean of the reference (2x7: no interior pixel, the loss is 1 everywhere)."""
+    depth, normal, weight, V, K = _normal_inputs(h, w, dtype, seed=h + w)
+    res = {}
+    for be in ("torch", "cpp"):
+        loss = normal_consistency_from_depth(normal, depth, weight, V, K, backend=be)
+        grads = torch.autograd.grad(1.7 * loss, (normal, depth), allow_unused=True)  # no interior: no depth term
+        res[be] = (loss, *(torch.zeros_like(x) if q is None else q for q, x in zip(grads, (normal, depth))))
+    for name, a, b in zip(("loss", "d_normal", "d_depth"), res["cpp"], res["torch"]):
+        assert a.dtype == dtype and a.shape == b.shape, name
+        assert _rel(a, b) < tol or (a - b).abs().max() < 1e-30, (name, _rel(a, b))
+    if min(h, w) < 3:
+        assert float(res["cpp"][0]) == 1.0 and (res["cpp"][2] == 0).all()
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+def test_normal_consistency_gradcheck(backend):
+    """Finite differences in float64 of the kernel and of the reference itself."""
+    depth, normal, weight, V, K = _normal_inputs(7, 9, F64, seed=5)
+    assert gradcheck(lambda n, d: normal_consistency_from_depth(n, d, weight, V, K, backend=backend), (normal, depth))
+
+
+def test_normal_consistency_of_a_plane():
+    """A tilted plane rendered with its own normal and weight 1: every interior pixel's depth
+    normal equals the rendered one, so the loss is the border's share (1 per border pixel) and it
+    faces the camera (n . view ray < 0)."""
+    h, w = 20, 30
+    V, K = torch.eye(4, dtype=F64), torch.tensor([[30.0, 0.0, 15.0], [0.0, 30.0, 10.0], [0.0, 0.0, 1.0]], dtype=F64)
+    n_plane = torch.tensor([0.3, -0.2, -1.0], dtype=F64)
+    n_plane = n_plane / n_plane.norm()
+    xs, ys = (torch.arange(w, dtype=F64) + 0.5 - 15.0) / 30.0, (torch.arange(h, dtype=F64) + 0.5 - 10.0) / 30.0
+    rays = torch.stack([xs[None, :].expand(h, w), ys[:, None].expand(h, w), torch.ones(h, w, dtype=F64)], -1)
+    depth = -4.0 / (rays @ n_plane)  # the plane n . P = 4 (the camera sits on the side n points to)
+    normal = n_plane.expand(h, w, 3).clone()
+    loss = normal_consistency_from_depth(normal, depth, torch.ones(h, w, dtype=F64), V, K, backend="cpp")
+    border = h * w - (h - 2) * (w - 2)
+    assert float(loss) == pytest.approx(border / (h * w), abs=1e-12)
+    flipped = normal_consistency_from_depth(-normal, depth, torch.ones(h, w, dtype=F64), V, K, backend="cpp")
+    assert float(flipped) == pytest.approx((border + 2 * (h - 2) * (w - 2)) / (h * w), abs=1e-12)
+
+
+def test_normal_consistency_thread_independent(ext):
+    depth, normal, weight, V, K = _normal_inputs(64, 48, torch.float32, seed=9)
+    outs = []
+    for nt in (1, 2):
+        ext.set_threads(nt)
+        loss = normal_consistency_from_depth(normal, depth, weight, V, K, backend="cpp")
+        outs.append((loss, *torch.autograd.grad(loss, (normal, depth))))
+    ext.set_threads(0)
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)

@@ -129,8 +129,9 @@ def _targets():
     from dpges.data.dataset import SceneData
     from dpges.train import optim, stage_a, stage_b, stage_c
 
-    fns = [_colour_cpp._ColourFn, _peel_cpp._SurfelPeelFn, _projection_cpp._SurfelsFn, _projection_cpp._GaussiansFn,
-           _splat_cpp._GaussianSplatFn, raster2dgs._Raster2DGSCpp, raster3dgs._Raster3DGSCpp]
+    fns = [_colour_cpp._ColourFn, _colour_cpp._ColourAtFn, _peel_cpp._SurfelPeelFn, _projection_cpp._SurfelsFn,
+           _projection_cpp._GaussiansFn, _splat_cpp._GaussianSplatFn, raster2dgs._Raster2DGSCpp,
+           raster3dgs._Raster3DGSCpp]
     out = [(f, "forward", "kernels_fwd") for f in fns] + [(f, "backward", "kernels_bwd") for f in fns]
     out += [(optim.ParamStore, "step", "optimizer"), (optim.ParamStore, "zero_grad", "optimizer"),
             (SceneData, "image", "data")]
@@ -140,7 +141,8 @@ def _targets():
             (stage_c.StageC, "_scheduled", "densify")]
     for mod in (stage_a, stage_b, stage_c):
         out += [(mod, n, "losses") for n in ("rgb_loss", "l1", "surfel_scale_loss", "transmittance_loss",
-                                             "normal_consistency_loss", "geo_loss") if hasattr(mod, n)]
+                                             "normal_consistency_loss", "normal_consistency_from_depth", "geo_loss")
+                 if hasattr(mod, n)]
     return out
 
 

@@ -7,6 +7,10 @@ term, and their backward zero-fills (N,16,3) slices 16 times; at 100k primitives
 than the rasterizers.  Inputs are assumed validated by the public functions.
 
 Gradients: sh (zero for coefficients above the active degree), sb, dirs.
+
+``colour_at_cpp`` (:func:`dpges.kernels.colour.colour_at`) also does the view directions and reads
+the DC and higher SH coefficients from the trainers' two leaves: no (N,16,3) concatenation and no
+normalise + its backward as separate torch ops (~1-3 ms of a training iteration at 25-50k primitives).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from torch import Tensor
 
 from ._build import EXTENSIONS
 
-__all__ = ["colour_cpp", "EXT"]
+__all__ = ["colour_cpp", "colour_at_cpp", "EXT"]
 
 EXT = ("dpges_colour", EXTENSIONS["dpges_colour"])
 
@@ -42,3 +46,33 @@ class _ColourFn(torch.autograd.Function):
 def colour_cpp(ext, sh: Tensor, sb: Tensor | None, dirs: Tensor, degree: int, clamp: bool) -> Tensor:
     """(N,3) colours: SH colour when ``sb`` is None, else spherical-beta colour (always clamped)."""
     return _ColourFn.apply(sh, sb, dirs, ext, int(degree), bool(clamp or sb is not None))
+
+
+class _ColourAtFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, sh_dc, sh_rest, sb, campos, ext, degree, clamp):
+        args = (means.contiguous(), campos.contiguous(), sh_dc.contiguous(),
+                sh_rest.contiguous() if sh_rest is not None else means.new_empty(0),
+                sb.contiguous() if sb is not None else means.new_empty(0))
+        ctx.ext, ctx.opts, ctx.has = ext, (degree, clamp), (sh_rest is not None, sb is not None)
+        # the spherical-beta lobe terms go to the backward instead of being evaluated twice
+        out, terms = ext.colour_at_forward(*args, degree, clamp, sb is not None and any(ctx.needs_input_grad[:4]))
+        ctx.save_for_backward(*args, terms)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        degree, clamp = ctx.opts
+        *args, terms = ctx.saved_tensors
+        d_dc, d_rest, d_sb, d_means = ctx.ext.colour_at_backward(*args, degree, clamp, g.contiguous(), terms)
+        has_rest, has_sb = ctx.has
+        return d_means, d_dc, (d_rest if has_rest else None), (d_sb if has_sb else None), None, None, None, None
+
+
+def colour_at_cpp(ext, means: Tensor, campos: Tensor, sh_dc: Tensor, sh_rest: Tensor | None, sb: Tensor | None,
+                  degree: int, clamp: bool) -> Tensor:
+    """(N,3) colours seen from ``campos`` (view directions computed inside; SH split into
+    ``sh_dc`` and ``sh_rest``, or all in ``sh_dc`` when ``sh_rest`` is None); gradients in
+    means, sh_dc, sh_rest and sb."""
+    return _ColourAtFn.apply(means, sh_dc, sh_rest, sb, campos, ext, int(degree), bool(clamp or sb is not None))

@@ -6,6 +6,11 @@ padding, mean over pixels and channels); the maths and its gradient are written 
 ops forward and backward on (H, W, 3) images, ~8 ms of every training iteration at 200x200.
 The forward also computes d SSIM / d img (training always back-propagates), so the backward is one
 scale-and-add.  Inputs are assumed validated by :func:`dpges.kernels.ssim.l1_ssim`.
+
+Also stage A's normal-consistency loss against the depth-derived normal
+(:func:`dpges.kernels.geometry.normal_consistency_from_depth`, ~15 torch ops and their backward,
+~3 ms of every stage-A iteration at 200x200 before it was compiled), the same way: the forward
+returns the gradients, the backward scales them.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from torch import Tensor
 
 from ._build import EXTENSIONS
 
-__all__ = ["l1_ssim_cpp", "EXT"]
+__all__ = ["l1_ssim_cpp", "normal_consistency_cpp", "EXT"]
 
 EXT = ("dpges_image_loss", EXTENSIONS["dpges_image_loss"])
 
@@ -42,3 +47,25 @@ def l1_ssim_cpp(ext, img: Tensor, gt: Tensor, window: Tensor) -> tuple[Tensor, T
     """(mean |img − gt|, mean SSIM), 0-dim, for (H, W, C) images; ``window`` the 1-D Gaussian (K,)
     in img's dtype.  Differentiable in ``img`` only (``gt`` is the ground truth)."""
     return _L1SSIMFn.apply(img, gt, window, ext)
+
+
+class _NormalConsistencyFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, normal, depth, weight, viewmat, K, ext):
+        want = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
+        loss, g_n, g_d = ext.normal_consistency_forward(normal.contiguous(), depth.contiguous(),
+                                                        weight.contiguous(), viewmat, K, want)
+        ctx.save_for_backward(g_n, g_d)
+        return loss
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        g_n, g_d = ctx.saved_tensors
+        return g_n * g, g_d * g, None, None, None, None
+
+
+def normal_consistency_cpp(ext, normal: Tensor, depth: Tensor, weight: Tensor, viewmat: Tensor, K: Tensor) -> Tensor:
+    """0-dim mean_x (1 - weight(x) normal(x) . V(depth)(x)) (the maths: ``csrc/image_loss.cpp``);
+    differentiable in ``normal`` and ``depth``, ``weight`` is a constant."""
+    return _NormalConsistencyFn.apply(normal, depth, weight, viewmat, K, ext)

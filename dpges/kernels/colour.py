@@ -13,11 +13,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._build import resolve_backend
-from ._colour_cpp import EXT, colour_cpp
+from ._colour_cpp import EXT, colour_at_cpp, colour_cpp
 from .constants import SB_BETA, SH_C0, SH_C1, SH_C2, SH_C3  # the one source of these constants
 from .validate import KernelInputError, check_count, check_same, check_tensor
 
-__all__ = ["view_dirs", "eval_sh", "sh_colour", "sb_colour", "SH_C0", "rgb_to_sh", "sh_to_rgb"]
+__all__ = ["view_dirs", "eval_sh", "sh_colour", "sb_colour", "colour_at", "SH_C0", "rgb_to_sh", "sh_to_rgb"]
 
 
 def rgb_to_sh(rgb: Tensor) -> Tensor:
@@ -149,3 +149,51 @@ def sb_colour(sh: Tensor, sb: Tensor, dirs: Tensor, sh_degree: int = 0, backend:
     xs = torch.where(pos, cosang, torch.ones_like(cosang))
     lobe = torch.where(pos, torch.exp(e * torch.log(xs)), torch.zeros_like(cosang))
     return torch.clamp(c0 + (rho * lobe[..., None]).sum(1), min=0.0)
+
+
+def colour_at(means: Tensor, campos: Tensor, sh_dc: Tensor, sh_rest: Tensor | None, degree: int,
+              sb: Tensor | None = None, clamp: bool = True, backend: str = "auto") -> Tensor:
+    """Colour of every primitive seen from ``campos``: ``sh_colour`` (or ``sb_colour`` when ``sb``
+    is given) of the coefficients [sh_dc | sh_rest] in the direction ``view_dirs(means, campos)``.
+
+    The one call the renderers and trainers make.  The compiled kernel computes the directions
+    and reads the two coefficient leaves in place (no concatenated copy, no separate normalise);
+    the torch backend is exactly that composition of the functions above.
+
+    Args:
+        means: (N,3).  campos: (3,) camera centre.
+        sh_dc: (N,1,3) DC coefficients, or (N,C,3) all of them when ``sh_rest`` is None.
+        sh_rest: (N,R,3) coefficients 1..R, or None.
+        degree: active SH degree (needs 1 + R >= (degree+1)^2).
+        sb: (N,L,6) spherical-beta lobes, or None (SH colour).
+        clamp: clamp the SH colour at 0 (always clamped with sb).
+    Returns:
+        (N,3), differentiable in means (through the view direction), sh_dc, sh_rest and sb.
+    """
+    check_tensor("means", means, (None, 3))
+    check_tensor("campos", campos, (3,))
+    if sh_rest is not None and sh_rest.shape[1] == 0:
+        sh_rest = None
+    if sh_rest is not None:
+        check_tensor("sh_dc", sh_dc, (means.shape[0], 1, 3))
+        check_tensor("sh_rest", sh_rest, (means.shape[0], None, 3))
+    else:
+        check_tensor("sh_dc", sh_dc, (means.shape[0], None, 3))
+    n_coeffs = sh_dc.shape[1] + (sh_rest.shape[1] if sh_rest is not None else 0)
+    if isinstance(degree, bool) or not isinstance(degree, int) or not 0 <= degree <= 3:
+        raise KernelInputError(f"SH degree must be an int in 0..3, got {degree!r}")
+    if n_coeffs < (degree + 1) ** 2:
+        raise KernelInputError(f"sh has {n_coeffs} coefficients per channel; degree {degree} needs {(degree + 1) ** 2}")
+    if sb is not None:
+        check_tensor("sb", sb, (means.shape[0], None, 6))
+    tensors = [("means", means), ("campos", campos), ("sh_dc", sh_dc)]
+    tensors += [(n, t) for n, t in (("sh_rest", sh_rest), ("sb", sb)) if t is not None]
+    check_same(tensors)
+    kind, ext = resolve_backend(backend, *(t for _, t in tensors), ext=EXT)
+    if kind == "cpp":
+        return colour_at_cpp(ext, means, campos, sh_dc, sh_rest, sb, degree, clamp)
+    sh = torch.cat([sh_dc, sh_rest], 1) if sh_rest is not None else sh_dc
+    dirs = view_dirs(means, campos)
+    if sb is None:
+        return sh_colour(sh, dirs, degree, clamp=clamp, backend="torch")
+    return sb_colour(sh, sb, dirs, sh_degree=degree, backend="torch")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from torch import Tensor
 
 from .constants import CUTOFF, FRUSTUM_CLAMP, MIP_FILTER, NEAR, NUM_LAYERS, RIM_WEIGHT
-from .colour import sb_colour, sh_colour, view_dirs
+from .colour import colour_at
 from .peel import PeelOutput, surfel_peel
 from .projection import (
     GaussianProjection,
@@ -141,11 +141,8 @@ def _degree(sh: Tensor, sh_degree: int | None) -> int:
 
 def _colours(sh: Tensor, sb: Tensor | None, means: Tensor, campos: Tensor, sh_degree: int | None,
              backend: str) -> Tensor:
-    dirs = view_dirs(means, campos)
-    deg = _degree(sh, sh_degree)
-    if sb is None:
-        return sh_colour(sh, dirs, deg, clamp=True, backend=backend)  # clamp at 0: METHOD.md §12-A17
-    return sb_colour(sh, sb, dirs, deg, backend=backend)
+    # clamp at 0: METHOD.md §12-A17
+    return colour_at(means, campos, sh, None, _degree(sh, sh_degree), sb=sb, clamp=True, backend=backend)
 
 
 def render_dpges(

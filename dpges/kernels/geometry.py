@@ -1,7 +1,8 @@
 """Depth-map geometry: back-projection and the depth-to-normal operator V(D) (METHOD.md §7, 2DGS).
 
 Used by 2DGS's normal-consistency loss in stage A (1 - n_render . V(D_surf)) and by the optional
-L_geo of stage C.  Pure PyTorch, differentiable in the depth map.
+L_geo of stage C.  Pure PyTorch, differentiable in the depth map; stage A's loss
+(:func:`normal_consistency_from_depth`) also has a compiled kernel (``csrc/image_loss.cpp``).
 
 Conventions (kernels contract): ``viewmat`` (4,4) world->camera, OpenCV axes; ``K`` (3,3);
 pixel (i, j) is sampled at its centre (i + 0.5, j + 0.5); depth is view-space z.
@@ -13,9 +14,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ._build import resolve_backend
+from ._image_loss_cpp import EXT, normal_consistency_cpp
 from .validate import check_camera, check_same, check_tensor
 
-__all__ = ["depth_to_points", "depth_to_normal"]
+__all__ = ["depth_to_points", "depth_to_normal", "normal_consistency_from_depth"]
 
 
 def depth_to_points(depth: Tensor, viewmat: Tensor, K: Tensor) -> Tensor:
@@ -63,3 +66,31 @@ def depth_to_normal(depth: Tensor, viewmat: Tensor, K: Tensor) -> Tensor:
     d_x = pts[1:-1, 2:] - pts[1:-1, :-2]
     n = F.normalize(torch.linalg.cross(d_y, d_x, dim=-1), dim=-1)
     return F.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
+
+
+def normal_consistency_from_depth(normal: Tensor, depth: Tensor, weight: Tensor, viewmat: Tensor, K: Tensor,
+                                  backend: str = "auto") -> Tensor:
+    """2DGS normal consistency against the depth-derived normal (stage A's L_n, METHOD.md §7).
+
+    Args:
+        normal: (H,W,3) rendered (blended) normal n.  depth: (H,W) surface depth D.
+        weight: (H,W) per-pixel weight a (stage A: the detached alpha); a constant, no gradient.
+        viewmat: (4,4) world->camera.  K: (3,3).
+        backend: auto | cpp | torch (``dpges.kernels._build.resolve_backend``).
+    Returns:
+        0-dim L = mean_x (1 - n(x) . (a(x) V(D)(x))), V = :func:`depth_to_normal` (0 on the
+        border), differentiable in ``normal`` and ``depth``.  The compiled kernel sums in double
+        per row, so its last bits differ from the reference's.
+    """
+    check_tensor("depth", depth, (None, None))
+    h, w = depth.shape
+    check_tensor("normal", normal, (h, w, 3))
+    check_tensor("weight", weight, (h, w))
+    check_camera(viewmat, K, w, h)
+    check_same([("normal", normal), ("depth", depth), ("weight", weight)])
+    kind, ext = resolve_backend(backend, normal, depth, weight, ext=EXT)
+    weight = weight.detach()
+    if kind == "cpp":
+        return normal_consistency_cpp(ext, normal, depth, weight, viewmat.detach(), K.detach())
+    dn = depth_to_normal(depth, viewmat, K) * weight[..., None]
+    return (1.0 - (normal * dn).sum(-1)).mean()

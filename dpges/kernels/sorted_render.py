@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from .colour import sb_colour, sh_colour, view_dirs
+from .colour import colour_at
 from .composite import GaussianParams
 from .constants import MIP_FILTER
 from .projection import camera_position, project_gaussians, project_surfels
@@ -32,10 +32,8 @@ def _sh_degree(g: GaussianParams) -> int:
 
 
 def _colours(g: GaussianParams, campos: Tensor, backend: str) -> Tensor:
-    dirs = view_dirs(g.means, campos)
-    if g.sb is not None and g.sb.shape[1] > 0:
-        return sb_colour(g.sh, g.sb, dirs, sh_degree=_sh_degree(g), backend=backend)
-    return sh_colour(g.sh, dirs, _sh_degree(g), backend=backend)
+    sb = g.sb if g.sb is not None and g.sb.shape[1] > 0 else None
+    return colour_at(g.means, campos, g.sh, None, _sh_degree(g), sb=sb, backend=backend)
 
 
 def render_3dgs(g: GaussianParams, viewmat: Tensor, K: Tensor, width: int, height: int, background: Tensor, *,

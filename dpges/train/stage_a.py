@@ -12,7 +12,8 @@ Each iteration: one training view (ViewSampler), render with :func:`rasterize_2d
 
 with λ_n = 0.05 once past ``normal_from`` (2DGS: iteration > 7000), n_r the rendered (blended,
 unnormalised) world normal, ñ = V(D) the normal of the rendered depth D (median depth for
-bounded scenes, expected depth otherwise; :func:`dpges.kernels.geometry.depth_to_normal`,
+bounded scenes, expected depth otherwise; :func:`dpges.kernels.geometry.depth_to_normal`; the loss is
+:func:`dpges.kernels.geometry.normal_consistency_from_depth`, compiled),
 facing the camera like the rendered normals) and α the detached
 rendered alpha (2DGS multiplies the depth normal by it).  Distortion λ = 0 (2DGS default).
 
@@ -65,8 +66,8 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from dpges.data.dataset import SceneData
-from dpges.kernels.colour import sh_colour, view_dirs
-from dpges.kernels.geometry import depth_to_normal
+from dpges.kernels.colour import colour_at
+from dpges.kernels.geometry import normal_consistency_from_depth
 from dpges.kernels.projection import camera_position, project_surfels
 from dpges.kernels.raster2dgs import CUTOFF, NEAR, Raster2DGSOutput, rasterize_2dgs
 from dpges.scene.params import GaussianSet, SurfelSet, num_sh_coeffs, rgb_to_sh
@@ -75,7 +76,7 @@ from .common import ViewSampler, exp_lr, psnr_of
 from .config import TrainConfig
 from .densify import TrainingError
 from .densify_2dgs import DensifyStats, densify_and_prune, reset_opacity
-from .losses import normal_consistency_loss, rgb_loss
+from .losses import rgb_loss
 from .optim import ParamStore
 
 __all__ = ["StageA", "StageAResult", "StageASchedule", "SURFEL_OPACITY"]
@@ -294,8 +295,7 @@ class StageA:
         deg = self.schedule.sh_degree_at(self.iteration, self.max_sh) if sh_degree is None else sh_degree
         proj = project_surfels(f["means"], f["quats"], torch.exp(f["log_scales"]), V, K, w, h, near=NEAR,
                                cutoff=CUTOFF, backend=self.cfg.backend)
-        sh = torch.cat([f["sh_dc"], f["sh_rest"]], 1)
-        colours = sh_colour(sh, view_dirs(f["means"], campos), deg, backend=self.cfg.backend)
+        colours = colour_at(f["means"], campos, f["sh_dc"], f["sh_rest"], deg, backend=self.cfg.backend)
         out = rasterize_2dgs(proj.transmats, colours, torch.sigmoid(f["opacity_raw"]), proj.depths, proj.means2d,
                              proj.radii, proj.normals, proj.valid, w, h, background=self.background,
                              means2d_grad_sink=sink, backend=self.cfg.backend)
@@ -311,8 +311,7 @@ class StageA:
         deg = self.schedule.sh_degree_at(self.iteration, self.max_sh)
         proj = project_surfels(f["means"], f["quats"], torch.exp(f["log_scales"]), V, K, camera.width, camera.height,
                                near=NEAR, cutoff=CUTOFF, backend=self.cfg.backend)
-        sh = torch.cat([f["sh_dc"], f["sh_rest"]], 1)
-        colours = sh_colour(sh, view_dirs(f["means"], camera_position(V)), deg, backend=self.cfg.backend)
+        colours = colour_at(f["means"], camera_position(V), f["sh_dc"], f["sh_rest"], deg, backend=self.cfg.backend)
         return rasterize_2dgs(proj.transmats, colours, torch.sigmoid(f["opacity_raw"]), proj.depths, proj.means2d,
                               proj.radii, proj.normals, proj.valid, camera.width, camera.height,
                               background=self.background, backend=self.cfg.backend).color
@@ -337,8 +336,8 @@ class StageA:
         loss = loss_rgb
         l_normal = 0.0
         if it > sch.normal_from:
-            dn = depth_to_normal(self._surface_depth(out), V, K) * out.alpha.detach()[..., None]
-            ln = normal_consistency_loss(out.normal, dn, torch.ones_like(out.alpha))
+            ln = normal_consistency_from_depth(out.normal, self._surface_depth(out), out.alpha.detach(), V, K,
+                                               backend=self.cfg.backend)
             loss = loss + LAMBDA_NORMAL * ln
             l_normal = float(ln.detach())
         if not bool(torch.isfinite(loss.detach())):

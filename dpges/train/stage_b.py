@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from dpges.kernels.colour import sb_colour, sh_colour, sh_to_rgb, view_dirs
+from dpges.kernels.colour import colour_at, sh_to_rgb
 from dpges.kernels.composite import GaussianParams
 from dpges.kernels.projection import camera_position, project_gaussians
 from dpges.kernels.raster3dgs import rasterize_3dgs
@@ -193,10 +193,9 @@ class StageB:
 
     # -- rendering -------------------------------------------------------------------------
     def _colours(self, g: GaussianParams, campos: torch.Tensor, degree: int) -> torch.Tensor:
-        dirs = view_dirs(g.means, campos)
         if self.colour == "sb":
-            return sb_colour(g.sh, g.sb, dirs, sh_degree=0, backend=self.cfg.backend)
-        return sh_colour(g.sh, dirs, degree, backend=self.cfg.backend)
+            return colour_at(g.means, campos, g.sh, None, 0, sb=g.sb, backend=self.cfg.backend)
+        return colour_at(g.means, campos, g.sh, None, degree, backend=self.cfg.backend)
 
     def render(self, camera, *, degree: int | None = None):
         """Render the current Gaussians into ``camera``.

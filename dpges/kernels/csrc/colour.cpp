@@ -4,6 +4,8 @@
 #include "dpges_torch.h"
 
 #include <algorithm>
+#include <cmath>
+#include <memory>
 #include <vector>
 
 #include "colour_math.h"
@@ -17,18 +19,45 @@ constexpr int kMaxCoeffs = 16;
 //: (primitive, lobe) entries per SIMD block: a whole number of vectors for float and double on
 //: SSE2, AVX2 and AVX-512, so every entry runs through the same vector code (no scalar tail)
 constexpr int kLanes = 16;
+//: F.normalize's clamp of the norm (view directions)
+constexpr double kDirEps = 1e-12;
+
+// Where the SH coefficients of primitive n lie: coefficient 0 at dc + n * sdc, coefficient i >= 1
+// at rest + n * srest + 3 (i - 1) (channels innermost).  One (N, C, 3) tensor is dc = sh,
+// rest = sh + 3, both strides 3 C; separate DC (N, 1, 3) and rest (N, R, 3) leaves (what the
+// trainers optimise) need no concatenation.  P is const T (inputs) or T (their gradients).
+template <typename P>
+struct ShView {
+    P* dc;
+    int64_t sdc;
+    P* rest;
+    int64_t srest;
+    int64_t count;  // coefficients per primitive (1 + R)
+    P& at(int64_t n, int i, int ch) const { return i == 0 ? dc[n * sdc + ch] : rest[n * srest + 3 * (i - 1) + ch]; }
+};
 
 // Per (primitive, lobe) quantities of the spherical-beta colour, computed branch-free in SIMD
 // blocks so that gcc vectorises sin/cos/exp/log/log1p (libmvec); the per-primitive loops then need
 // no transcendental functions.
+// They live in one buffer of kPerEntry values per entry: owned, or a tensor that the forward
+// hands to the backward (colour_at), so training evaluates the transcendentals once per step.
 template <typename T>
 struct LobeTerms {
-    // one entry per (primitive, lobe): value max(0, v.mu)^e, cos = v.mu, e, log(cos) (0 if cos <= 0)
-    std::vector<T> lobe, cs, e, lg;
+    static constexpr int64_t kPerEntry = 14;
+    // one per (primitive, lobe) entry: value max(0, v.mu)^e, cos = v.mu, e, log(cos) (0 if cos <= 0)
+    T *lobe = nullptr, *cs = nullptr, *e = nullptr, *lg = nullptr;
     // three per entry: rho = softplus(rgb), rho' (softplus derivative)
-    std::vector<T> rho, rhog;
+    T *rho = nullptr, *rhog = nullptr;
     // four per entry: sin th, cos th, sin ph, cos ph
-    std::vector<T> trig;
+    T* trig = nullptr;
+    std::unique_ptr<T[]> own;
+    void bind(T* base, int64_t M) {
+        lobe = base, cs = lobe + M, e = cs + M, lg = e + M, rho = lg + M, rhog = rho + 3 * M, trig = rhog + 3 * M;
+    }
+    void allocate(int64_t M) {
+        own.reset(new T[kPerEntry * M]);  // uninitialised: sb_lobes writes what is read
+        bind(own.get(), M);
+    }
 };
 
 // Entries are processed in fixed blocks of kLanes (the last one padded with copies of its first
@@ -37,10 +66,7 @@ struct LobeTerms {
 // false) and the backward (grads true), which only differ in what they store.
 template <typename T>
 void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, LobeTerms<T>& o) {
-    const int64_t M = N * L;
-    o.lobe.resize(M);
-    o.rho.resize(3 * M);
-    if (grads) o.cs.resize(M), o.e.resize(M), o.lg.resize(M), o.rhog.resize(3 * M), o.trig.resize(4 * M);
+    const int64_t M = N * L;  // o is bound to kPerEntry * M values
     const int64_t blocks = (M + kLanes - 1) / kLanes;
 #pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads()) if (blocks > 64)
     for (int64_t b = 0; b < blocks; ++b) {
@@ -80,14 +106,13 @@ void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, Lobe
 // Per primitive n: the SH basis Y, the SH colour c0 = 0.5 + sum_i Y_i k_i and the colour before
 // the final clamp, c = c0 (SH) or max(0, c0) + sum_l rho_l lobe_l (SB); shared by forward and backward.
 template <typename T>
-inline void colour_terms(int64_t n, int deg, const T* sh, int64_t C, bool has_sb, int64_t L, const T* dirs,
+inline void colour_terms(int64_t n, int deg, const ShView<const T>& sh, bool has_sb, int64_t L, const T* dirs,
                          const LobeTerms<T>& lt, T* Y, T* c0, T* c) {
     const int nb = (deg + 1) * (deg + 1);
     sh_basis<T>(deg, dirs[3 * n], dirs[3 * n + 1], dirs[3 * n + 2], Y);
-    const T* k = sh + n * C * 3;
     for (int ch = 0; ch < 3; ++ch) c0[ch] = T(0.5);
     for (int i = 0; i < nb; ++i)
-        for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * k[3 * i + ch];
+        for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * sh.at(n, i, ch);
     for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch];
     if (!has_sb) return;
     for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch] > T(0) ? c0[ch] : T(0);
@@ -97,30 +122,38 @@ inline void colour_terms(int64_t n, int deg, const T* sh, int64_t C, bool has_sb
 
 // out (N,3) = SH colour (sb empty) or SB colour.
 template <typename T>
-void colour_forward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
-                         bool clamp, T* out) {
+void colour_forward_impl(const ShView<const T>& sh, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
+                         bool clamp, T* out, T* stash = nullptr) {
     LobeTerms<T> lt;
-    if (sb) sb_lobes<T>(sb, dirs, N, L, false, lt);
+    if (sb) {  // with a stash, every term the backward needs (the same lane code: the same values)
+        if (stash) lt.bind(stash, N * L); else lt.allocate(N * L);
+        sb_lobes<T>(sb, dirs, N, L, stash != nullptr, lt);
+    }
 #pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t n = 0; n < N; ++n) {
         T Y[kMaxCoeffs], c0[3], c[3];
-        colour_terms<T>(n, deg, sh, C, sb != nullptr, L, dirs, lt, Y, c0, c);
+        colour_terms<T>(n, deg, sh, sb != nullptr, L, dirs, lt, Y, c0, c);
         for (int ch = 0; ch < 3; ++ch) out[3 * n + ch] = (clamp && c[ch] < T(0)) ? T(0) : c[ch];
     }
 }
 
 template <typename T>
-void colour_backward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
-                          bool clamp, const T* g_out, T* d_sh, T* d_sb, T* d_dirs) {
+void colour_backward_impl(const ShView<const T>& sh, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
+                          bool clamp, const T* g_out, const ShView<T>& d_sh, T* d_sb, T* d_dirs,
+                          T* stash = nullptr) {
     const int nb = (deg + 1) * (deg + 1);
     LobeTerms<T> lt;
-    if (sb) sb_lobes<T>(sb, dirs, N, L, true, lt);
+    if (sb && stash) {
+        lt.bind(stash, N * L);  // the forward's terms
+    } else if (sb) {
+        lt.allocate(N * L);
+        sb_lobes<T>(sb, dirs, N, L, true, lt);
+    }
 #pragma omp parallel for schedule(static) num_threads(dpges::kernel_threads())
     for (int64_t n = 0; n < N; ++n) {
         const T x = dirs[3 * n], y = dirs[3 * n + 1], z = dirs[3 * n + 2];
-        const T* k = sh + n * C * 3;
         T Y[kMaxCoeffs], c0[3], c[3];
-        colour_terms<T>(n, deg, sh, C, sb != nullptr, L, dirs, lt, Y, c0, c);
+        colour_terms<T>(n, deg, sh, sb != nullptr, L, dirs, lt, Y, c0, c);
         T g[3] = {g_out[3 * n], g_out[3 * n + 1], g_out[3 * n + 2]};
         T dd[3] = {T(0), T(0), T(0)};
         if (sb != nullptr) {
@@ -157,16 +190,16 @@ void colour_backward_impl(const T* sh, int64_t C, const T* sb, int64_t L, const 
             for (int ch = 0; ch < 3; ++ch)
                 if (c0[ch] < T(0)) g[ch] = T(0);
         }
-        T* dk = d_sh + n * C * 3;
         T a[kMaxCoeffs];
         for (int i = 0; i < nb; ++i) {
             a[i] = T(0);
             for (int ch = 0; ch < 3; ++ch) {
-                dk[3 * i + ch] = Y[i] * g[ch];
-                a[i] += g[ch] * k[3 * i + ch];
+                d_sh.at(n, i, ch) = Y[i] * g[ch];
+                a[i] += g[ch] * sh.at(n, i, ch);
             }
         }
-        for (int64_t i = 3 * nb; i < 3 * C; ++i) dk[i] = T(0);
+        for (int i = nb; i < d_sh.count; ++i)
+            for (int ch = 0; ch < 3; ++ch) d_sh.at(n, i, ch) = T(0);
         sh_basis_vjp<T>(deg, x, y, z, a, dd);
         for (int j = 0; j < 3; ++j) d_dirs[3 * n + j] = dd[j];
     }
@@ -186,15 +219,20 @@ void check_inputs(const Tensor& sh, const Tensor& sb, const Tensor& dirs, int64_
     TORCH_CHECK(dirs.scalar_type() == sh.scalar_type(), "dirs and sh dtypes differ");
 }
 
+template <typename P>
+ShView<P> whole_sh(P* sh, int64_t C) {
+    return {sh, 3 * C, sh + 3, 3 * C, C};
+}
+
 Tensor colour_forward(Tensor sh, Tensor sb, Tensor dirs, int64_t deg, bool clamp) {
     check_inputs(sh, sb, dirs, deg);
     const int64_t N = sh.size(0);
     Tensor out = torch::empty({N, 3}, sh.options());
     const bool has_sb = sb.numel() > 0;
     AT_DISPATCH_FLOATING_TYPES(sh.scalar_type(), "colour_forward", [&] {
-        colour_forward_impl<scalar_t>(sh.data_ptr<scalar_t>(), sh.size(1), has_sb ? sb.data_ptr<scalar_t>() : nullptr,
-                                      has_sb ? sb.size(1) : 0, dirs.data_ptr<scalar_t>(), N, int(deg), clamp,
-                                      out.data_ptr<scalar_t>());
+        colour_forward_impl<scalar_t>(whole_sh<const scalar_t>(sh.data_ptr<scalar_t>(), sh.size(1)),
+                                      has_sb ? sb.data_ptr<scalar_t>() : nullptr, has_sb ? sb.size(1) : 0,
+                                      dirs.data_ptr<scalar_t>(), N, int(deg), clamp, out.data_ptr<scalar_t>());
     });
     return out;
 }
@@ -209,12 +247,136 @@ std::vector<Tensor> colour_backward(Tensor sh, Tensor sb, Tensor dirs, int64_t d
     Tensor d_sh = torch::empty_like(sh), d_dirs = torch::empty_like(dirs);
     Tensor d_sb = has_sb ? torch::empty_like(sb) : torch::empty({0}, sh.options());
     AT_DISPATCH_FLOATING_TYPES(sh.scalar_type(), "colour_backward", [&] {
-        colour_backward_impl<scalar_t>(sh.data_ptr<scalar_t>(), sh.size(1), has_sb ? sb.data_ptr<scalar_t>() : nullptr,
-                                       has_sb ? sb.size(1) : 0, dirs.data_ptr<scalar_t>(), N, int(deg), clamp,
-                                       g_out.data_ptr<scalar_t>(), d_sh.data_ptr<scalar_t>(),
+        colour_backward_impl<scalar_t>(whole_sh<const scalar_t>(sh.data_ptr<scalar_t>(), sh.size(1)),
+                                       has_sb ? sb.data_ptr<scalar_t>() : nullptr, has_sb ? sb.size(1) : 0,
+                                       dirs.data_ptr<scalar_t>(), N, int(deg), clamp, g_out.data_ptr<scalar_t>(),
+                                       whole_sh<scalar_t>(d_sh.data_ptr<scalar_t>(), sh.size(1)),
                                        has_sb ? d_sb.data_ptr<scalar_t>() : nullptr, d_dirs.data_ptr<scalar_t>());
     });
     return {d_sh, d_sb, d_dirs};
+}
+
+// ---- colour at the primitives' positions: view directions and split SH inside the kernel ------
+//
+// v_n = (p_n - campos) / max(|p_n - campos|, 1e-12) (dpges.kernels.colour.view_dirs) and the
+// colour of SH coefficients [sh_dc | sh_rest] (no concatenated copy); the backward maps the
+// direction gradient g_v to the position, g_p = (g_v - v (v . g_v)) / |p - campos| (g_v / 1e-12
+// below the clamp, as F.normalize).
+
+template <typename T>
+void view_dirs_impl(const T* means, const T* campos, int64_t N, T* dirs, T* norms) {
+    const T cx = campos[0], cy = campos[1], cz = campos[2];
+    dpges::parallel_for(0, N, 4096, [&](int64_t n0, int64_t n1) {
+        for (int64_t n = n0; n < n1; ++n) {
+            const T dx = means[3 * n] - cx, dy = means[3 * n + 1] - cy, dz = means[3 * n + 2] - cz;
+            const T nrm = std::sqrt(dx * dx + dy * dy + dz * dz);
+            const T den = nrm > T(kDirEps) ? nrm : T(kDirEps);
+            dirs[3 * n] = dx / den, dirs[3 * n + 1] = dy / den, dirs[3 * n + 2] = dz / den;
+            norms[n] = nrm;
+        }
+    });
+}
+
+template <typename T>
+void dirs_to_means_impl(const T* dirs, const T* norms, const T* d_dirs, int64_t N, T* d_means) {
+    dpges::parallel_for(0, N, 4096, [&](int64_t n0, int64_t n1) {
+        for (int64_t n = n0; n < n1; ++n) {
+            const T* v = dirs + 3 * n;
+            const T* g = d_dirs + 3 * n;
+            if (norms[n] > T(kDirEps)) {
+                const T vg = v[0] * g[0] + v[1] * g[1] + v[2] * g[2];
+                for (int k = 0; k < 3; ++k) d_means[3 * n + k] = (g[k] - v[k] * vg) / norms[n];
+            } else {
+                for (int k = 0; k < 3; ++k) d_means[3 * n + k] = g[k] / T(kDirEps);
+            }
+        }
+    });
+}
+
+void check_at_inputs(const Tensor& means, const Tensor& campos, const Tensor& dc, const Tensor& rest, const Tensor& sb,
+                     int64_t deg) {
+    TORCH_CHECK(means.dim() == 2 && means.size(1) == 3 && means.is_contiguous(), "means must be contiguous (N, 3)");
+    const int64_t N = means.size(0);
+    TORCH_CHECK(campos.numel() == 3 && campos.is_contiguous() && campos.scalar_type() == means.scalar_type(),
+                "campos must be a contiguous (3,) tensor of the means' dtype");
+    TORCH_CHECK(dc.dim() == 3 && dc.size(0) == N && dc.size(2) == 3 && dc.is_contiguous() &&
+                    dc.scalar_type() == means.scalar_type(),
+                "sh_dc must be contiguous (N, C, 3) of the means' dtype");
+    const bool has_rest = rest.numel() > 0;
+    const int64_t R = has_rest ? rest.size(1) : dc.size(1) - 1;  // coefficients after the first
+    TORCH_CHECK(!has_rest || dc.size(1) == 1, "with sh_rest, sh_dc must be (N, 1, 3)");
+    if (has_rest)
+        TORCH_CHECK(rest.dim() == 3 && rest.size(0) == N && rest.size(2) == 3 && rest.is_contiguous() &&
+                        rest.scalar_type() == means.scalar_type(),
+                    "sh_rest must be contiguous (N, R, 3) of the means' dtype");
+    TORCH_CHECK(deg >= 0 && deg <= 3 && 1 + R >= (deg + 1) * (deg + 1), "SH degree 0..3 within sh_dc + sh_rest");
+    TORCH_CHECK(1 + R <= kMaxCoeffs, "at most 16 SH coefficients");
+    if (sb.numel() > 0)
+        TORCH_CHECK(sb.dim() == 3 && sb.size(2) == 6 && sb.size(0) == N && sb.is_contiguous() &&
+                        sb.scalar_type() == means.scalar_type(),
+                    "sb must be contiguous (N, L, 6) of the means' dtype");
+}
+
+// sh_dc (N, 1, 3) + sh_rest (N, R, 3), or sh_dc alone holding all C coefficients (rest empty)
+template <typename P>
+ShView<P> split_sh(P* dc, int64_t C, P* rest, int64_t R) {
+    return rest != nullptr ? ShView<P>{dc, 3, rest, 3 * R, 1 + R} : whole_sh<P>(dc, C);
+}
+
+// colour_at_forward(means, campos, sh_dc, sh_rest, sb, degree, clamp, stash) -> [(N,3) colours, lobe
+// terms for the backward (14 N L values; empty unless stash and sb)]; sh_rest empty: sh_dc holds
+// every coefficient; sb empty: SH colour
+std::vector<Tensor> colour_at_forward(Tensor means, Tensor campos, Tensor dc, Tensor rest, Tensor sb, int64_t deg,
+                                      bool clamp, bool stash) {
+    check_at_inputs(means, campos, dc, rest, sb, deg);
+    const int64_t N = means.size(0), C = dc.size(1), R = rest.numel() > 0 ? rest.size(1) : 0;
+    const bool has_sb = sb.numel() > 0;
+    Tensor out = torch::empty({N, 3}, means.options());
+    Tensor terms = (stash && has_sb) ? torch::empty({LobeTerms<float>::kPerEntry * N * sb.size(1)}, means.options())
+                                     : torch::empty({0}, means.options());
+    AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "colour_at_forward", [&] {
+        std::vector<scalar_t> dirs(3 * N), norms(N);
+        view_dirs_impl<scalar_t>(means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), N, dirs.data(), norms.data());
+        colour_forward_impl<scalar_t>(
+            split_sh<const scalar_t>(dc.data_ptr<scalar_t>(), C, R > 0 ? rest.data_ptr<scalar_t>() : nullptr, R),
+            has_sb ? sb.data_ptr<scalar_t>() : nullptr, has_sb ? sb.size(1) : 0, dirs.data(), N, int(deg), clamp,
+            out.data_ptr<scalar_t>(), terms.numel() > 0 ? terms.data_ptr<scalar_t>() : nullptr);
+    });
+    return {out, terms};
+}
+
+// colour_at_backward(means, campos, sh_dc, sh_rest, sb, degree, clamp, g_out, terms) -> [d_sh_dc,
+// d_sh_rest, d_sb, d_means] (d_sh_rest / d_sb empty when the input is); terms: the forward's stash,
+// or empty (recomputed; the same values)
+std::vector<Tensor> colour_at_backward(Tensor means, Tensor campos, Tensor dc, Tensor rest, Tensor sb, int64_t deg,
+                                       bool clamp, Tensor g_out, Tensor terms) {
+    check_at_inputs(means, campos, dc, rest, sb, deg);
+    const int64_t N = means.size(0), C = dc.size(1), R = rest.numel() > 0 ? rest.size(1) : 0;
+    TORCH_CHECK(g_out.sizes() == torch::IntArrayRef({N, 3}) && g_out.is_contiguous() &&
+                    g_out.scalar_type() == means.scalar_type(),
+                "grad of the colours must be contiguous (N, 3) of the input dtype");
+    const bool has_sb = sb.numel() > 0;
+    Tensor d_dc = torch::empty_like(dc), d_means = torch::empty_like(means);
+    Tensor d_rest = R > 0 ? torch::empty_like(rest) : torch::empty({0}, means.options());
+    Tensor d_sb = has_sb ? torch::empty_like(sb) : torch::empty({0}, means.options());
+    const bool use_terms = has_sb && terms.numel() > 0;
+    if (use_terms)
+        TORCH_CHECK(terms.numel() == LobeTerms<float>::kPerEntry * N * sb.size(1) && terms.is_contiguous() &&
+                        terms.scalar_type() == means.scalar_type(),
+                    "terms must be colour_at_forward's stash of these inputs");
+    AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "colour_at_backward", [&] {
+        std::vector<scalar_t> dirs(3 * N), norms(N), d_dirs(3 * N);
+        view_dirs_impl<scalar_t>(means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), N, dirs.data(), norms.data());
+        colour_backward_impl<scalar_t>(
+            split_sh<const scalar_t>(dc.data_ptr<scalar_t>(), C, R > 0 ? rest.data_ptr<scalar_t>() : nullptr, R),
+            has_sb ? sb.data_ptr<scalar_t>() : nullptr, has_sb ? sb.size(1) : 0, dirs.data(), N, int(deg), clamp,
+            g_out.data_ptr<scalar_t>(),
+            split_sh<scalar_t>(d_dc.data_ptr<scalar_t>(), C, R > 0 ? d_rest.data_ptr<scalar_t>() : nullptr, R),
+            has_sb ? d_sb.data_ptr<scalar_t>() : nullptr, d_dirs.data(),
+            use_terms ? terms.data_ptr<scalar_t>() : nullptr);
+        dirs_to_means_impl<scalar_t>(dirs.data(), norms.data(), d_dirs.data(), N, d_means.data_ptr<scalar_t>());
+    });
+    return {d_dc, d_rest, d_sb, d_means};
 }
 
 }  // namespace
@@ -227,4 +389,10 @@ TORCH_LIBRARY(dpges_colour, m) {
     m.def("colour_forward", &colour_forward);
     // colour_backward(sh, sb, dirs, degree, clamp, g_out) -> [d_sh, d_sb, d_dirs]
     m.def("colour_backward", &colour_backward);
+    // colour_at_forward(means, campos, sh_dc, sh_rest, sb, degree, clamp, stash) -> [(N,3), terms]:
+    // view directions and the split SH inside the kernel; terms: the SB lobe terms for the backward
+    m.def("colour_at_forward", &colour_at_forward);
+    // colour_at_backward(means, campos, sh_dc, sh_rest, sb, degree, clamp, g_out, terms) -> [d_sh_dc,
+    // d_sh_rest, d_sb, d_means]
+    m.def("colour_at_backward", &colour_at_backward);
 }

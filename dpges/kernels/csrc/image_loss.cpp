@@ -211,12 +211,185 @@ Tensor l1_ssim_backward(Tensor x, Tensor y, Tensor dssim, double g_l1, double g_
     return out;
 }
 
+
+// ---- 2DGS normal consistency against the depth-derived normal (stage A's L_n) -----------------
+//
+// Reference: dpges/kernels/geometry.py::depth_to_normal and dpges/train/losses.py::
+// normal_consistency_loss (docs/METHOD.md §7).  Inputs: the rendered normal n (H, W, 3), the
+// surface depth D (H, W), a per-pixel weight a (H, W) (the detached alpha: a constant), the
+// world->camera [R | t] and intrinsics (fx, fy, cx, cy).  With the pixel ray r = ((i + 0.5 - cx) /
+// fx, (j + 0.5 - cy) / fy, 1) of pixel (row j, column i), its world point P = R^T (D r - t), and on
+// interior pixels
+//   dy = P[j+1, i] - P[j-1, i],  dx = P[j, i+1] - P[j, i-1],  c = dy x dx,
+//   v = c / max(|c|, 1e-12)  (v = 0 on the 1-pixel border),
+//   L = (1 / HW) sum_x (1 - a(x) n(x) . v(x)).
+// Gradients (g = dL_total / dL):
+//   dL/dn = -g a v / HW;   with g_v = -g a n / HW,  g_c = (g_v - v (v . g_v)) / |c|  (g_v / 1e-12
+//   when |c| <= 1e-12, as F.normalize's clamp),  g_dy = dx x g_c,  g_dx = g_c x dy,
+//   g_P[j, i] = g_dy[j-1, i] - g_dy[j+1, i] + g_dx[j, i-1] - g_dx[j, i+1]  (zero outside the interior),
+//   dL/dD = g_P . (R^T r)   (the translation cancels in the differences but not in P itself).
+// The backward gathers instead of scattering, so every output is written by one thread.
+
+constexpr double kNormalEps = 1e-12;
+
+struct DepthCamera {
+    double R[9], t[3], fx, fy, cx, cy;
+};
+
+DepthCamera depth_camera(const Tensor& viewmat, const Tensor& K) {
+    TORCH_CHECK(viewmat.sizes() == torch::IntArrayRef({4, 4}) && K.sizes() == torch::IntArrayRef({3, 3}),
+                "viewmat must be (4, 4) and K (3, 3)");
+    Tensor V = viewmat.to(torch::kDouble).contiguous(), k = K.to(torch::kDouble).contiguous();
+    const double *v = V.data_ptr<double>(), *kk = k.data_ptr<double>();
+    DepthCamera c;
+    for (int a = 0; a < 3; ++a) {
+        for (int b = 0; b < 3; ++b) c.R[3 * a + b] = v[4 * a + b];
+        c.t[a] = v[4 * a + 3];
+    }
+    c.fx = kk[0], c.fy = kk[4], c.cx = kk[2], c.cy = kk[5];
+    return c;
+}
+
+// P (H, W, 3) world points and w (H, W, 3) = R^T r (dP/dD) of every pixel.
+template <typename T>
+void depth_points(const T* D, int64_t H, int64_t W, const DepthCamera& c, T* P, T* w) {
+    T R[9], t[3];
+    for (int q = 0; q < 9; ++q) R[q] = T(c.R[q]);
+    for (int q = 0; q < 3; ++q) t[q] = T(c.t[q]);
+    const T fx = T(c.fx), fy = T(c.fy), cx = T(c.cx), cy = T(c.cy);
+    dpges::parallel_for(0, H, 16, [&](int64_t j0, int64_t j1) {
+        for (int64_t j = j0; j < j1; ++j) {
+            const T ry = (T(j) + T(0.5) - cy) / fy;
+            for (int64_t i = 0; i < W; ++i) {
+                const T rx = (T(i) + T(0.5) - cx) / fx, d = D[j * W + i];
+                const T cam[3] = {rx * d - t[0], ry * d - t[1], d - t[2]}, r[3] = {rx, ry, T(1)};
+                T* p = P + 3 * (j * W + i);
+                T* ww = w + 3 * (j * W + i);
+                for (int k = 0; k < 3; ++k) {
+                    p[k] = R[k] * cam[0] + R[3 + k] * cam[1] + R[6 + k] * cam[2];
+                    ww[k] = R[k] * r[0] + R[3 + k] * r[1] + R[6 + k] * r[2];
+                }
+            }
+        }
+    });
+}
+
+// dy, dx, c = dy x dx and |c| at interior pixel (j, i).
+template <typename T>
+inline void depth_cross(const T* P, int64_t W, int64_t j, int64_t i, T* dy, T* dx, T* c, T& nc) {
+    const T *pu = P + 3 * ((j + 1) * W + i), *pd = P + 3 * ((j - 1) * W + i);
+    const T *pr = P + 3 * (j * W + i + 1), *pl = P + 3 * (j * W + i - 1);
+    for (int k = 0; k < 3; ++k) dy[k] = pu[k] - pd[k], dx[k] = pr[k] - pl[k];
+    c[0] = dy[1] * dx[2] - dy[2] * dx[1];
+    c[1] = dy[2] * dx[0] - dy[0] * dx[2];
+    c[2] = dy[0] * dx[1] - dy[1] * dx[0];
+    nc = std::sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
+}
+
+template <typename T>
+double normal_consistency_impl(const T* n, const T* D, const T* a, int64_t H, int64_t W, const DepthCamera& cam,
+                               bool want_grad, T g, T* g_n, T* g_D) {
+    std::vector<T> P(3 * H * W), w(3 * H * W);
+    depth_points<T>(D, H, W, cam, P.data(), w.data());
+    std::vector<double> rows(H, 0.0);
+    std::vector<T> gdy, gdx;
+    if (want_grad) gdy.assign(3 * H * W, T(0)), gdx.assign(3 * H * W, T(0));
+    const T inv_hw = T(1.0 / double(H * W));
+    dpges::parallel_for(0, H, 16, [&](int64_t j0, int64_t j1) {
+        for (int64_t j = j0; j < j1; ++j) {
+            double acc = 0.0;
+            for (int64_t i = 0; i < W; ++i) {
+                const int64_t x = j * W + i;
+                T v[3] = {T(0), T(0), T(0)}, dy[3], dx[3], c[3], nc = T(0);
+                const bool inner = j > 0 && j < H - 1 && i > 0 && i < W - 1;
+                if (inner) {
+                    depth_cross<T>(P.data(), W, j, i, dy, dx, c, nc);
+                    const T den = nc > T(kNormalEps) ? nc : T(kNormalEps);
+                    for (int k = 0; k < 3; ++k) v[k] = c[k] / den;
+                }
+                const T* nx = n + 3 * x;
+                const T dot = nx[0] * v[0] + nx[1] * v[1] + nx[2] * v[2];
+                acc += double(T(1) - a[x] * dot);
+                if (!want_grad) continue;
+                for (int k = 0; k < 3; ++k) g_n[3 * x + k] = -g * a[x] * v[k] * inv_hw;
+                if (!inner) continue;
+                T gv[3], gc[3];
+                for (int k = 0; k < 3; ++k) gv[k] = -g * a[x] * nx[k] * inv_hw;
+                if (nc > T(kNormalEps)) {
+                    const T vg = v[0] * gv[0] + v[1] * gv[1] + v[2] * gv[2];
+                    for (int k = 0; k < 3; ++k) gc[k] = (gv[k] - v[k] * vg) / nc;
+                } else {
+                    for (int k = 0; k < 3; ++k) gc[k] = gv[k] / T(kNormalEps);
+                }
+                T* ga = gdy.data() + 3 * x;
+                T* gb = gdx.data() + 3 * x;
+                ga[0] = dx[1] * gc[2] - dx[2] * gc[1];
+                ga[1] = dx[2] * gc[0] - dx[0] * gc[2];
+                ga[2] = dx[0] * gc[1] - dx[1] * gc[0];
+                gb[0] = gc[1] * dy[2] - gc[2] * dy[1];
+                gb[1] = gc[2] * dy[0] - gc[0] * dy[2];
+                gb[2] = gc[0] * dy[1] - gc[1] * dy[0];
+            }
+            rows[j] = acc;
+        }
+    });
+    if (want_grad) {
+        // gdy / gdx are zero outside the interior, so the neighbours below are read only in range
+        dpges::parallel_for(0, H, 16, [&](int64_t j0, int64_t j1) {
+            for (int64_t j = j0; j < j1; ++j)
+                for (int64_t i = 0; i < W; ++i) {
+                    T gp[3] = {T(0), T(0), T(0)};
+                    for (int k = 0; k < 3; ++k) {
+                        if (j > 0) gp[k] += gdy[3 * ((j - 1) * W + i) + k];
+                        if (j < H - 1) gp[k] -= gdy[3 * ((j + 1) * W + i) + k];
+                        if (i > 0) gp[k] += gdx[3 * (j * W + i - 1) + k];
+                        if (i < W - 1) gp[k] -= gdx[3 * (j * W + i + 1) + k];
+                    }
+                    const T* ww = w.data() + 3 * (j * W + i);
+                    g_D[j * W + i] = gp[0] * ww[0] + gp[1] * ww[1] + gp[2] * ww[2];
+                }
+        });
+    }
+    double total = 0.0;
+    for (int64_t j = 0; j < H; ++j) total += rows[j];
+    return total / double(H * W);
+}
+
+void check_normal_inputs(const Tensor& n, const Tensor& D, const Tensor& a) {
+    TORCH_CHECK(D.dim() == 2 && D.is_contiguous(), "depth must be a contiguous (H, W) tensor");
+    TORCH_CHECK(n.dim() == 3 && n.size(0) == D.size(0) && n.size(1) == D.size(1) && n.size(2) == 3 &&
+                    n.is_contiguous() && n.scalar_type() == D.scalar_type(),
+                "normal must be a contiguous (H, W, 3) tensor of depth's dtype");
+    TORCH_CHECK(a.sizes() == D.sizes() && a.is_contiguous() && a.scalar_type() == D.scalar_type(),
+                "weight must be a contiguous (H, W) tensor of depth's dtype");
+}
+
+// normal_consistency_forward(normal, depth, weight, viewmat, K, want_grad) -> [L (0-dim), dL/dnormal
+// (H, W, 3), dL/ddepth (H, W)] (the gradients of L itself, empty unless want_grad)
+std::vector<Tensor> normal_consistency_forward(Tensor n, Tensor D, Tensor a, Tensor viewmat, Tensor K,
+                                               bool want_grad) {
+    check_normal_inputs(n, D, a);
+    const DepthCamera cam = depth_camera(viewmat, K);
+    const int64_t H = D.size(0), W = D.size(1);
+    Tensor loss = torch::empty({}, D.options());
+    Tensor g_n = want_grad ? torch::empty_like(n) : torch::empty({0}, D.options());
+    Tensor g_D = want_grad ? torch::empty_like(D) : torch::empty({0}, D.options());
+    AT_DISPATCH_FLOATING_TYPES(D.scalar_type(), "normal_consistency_forward", [&] {
+        const double l = normal_consistency_impl<scalar_t>(
+            n.data_ptr<scalar_t>(), D.data_ptr<scalar_t>(), a.data_ptr<scalar_t>(), H, W, cam, want_grad,
+            scalar_t(1), want_grad ? g_n.data_ptr<scalar_t>() : nullptr, want_grad ? g_D.data_ptr<scalar_t>() : nullptr);
+        *loss.data_ptr<scalar_t>() = scalar_t(l);
+    });
+    return {loss, g_n, g_D};
+}
 }  // namespace
 
-// L1 + SSIM of two images with the gradient in the first (CPU/OpenMP).
+// L1 + SSIM of two images with the gradient in the first, and 2DGS normal consistency (CPU/OpenMP).
 // Called as torch.ops.dpges_image_loss.<op>(...) (positional arguments).
 TORCH_LIBRARY(dpges_image_loss, m) {
     DPGES_THREAD_OPS(m);
     m.def("l1_ssim_forward", &l1_ssim_forward);
     m.def("l1_ssim_backward", &l1_ssim_backward);
+    // normal_consistency_forward(normal, depth, weight, viewmat, K, want_grad) -> [L, dL/dnormal, dL/ddepth]
+    m.def("normal_consistency_forward", &normal_consistency_forward);
 }
