@@ -164,10 +164,10 @@ def test_colour_at_matches_reference(dtype, tol, layout, degree, model):
     for i, (a, b) in enumerate(zip(res["cpp"], res["torch"])):
         assert a.shape == b.shape and a.dtype == dtype, i
         assert _rel(a, b) < tol, (i, _rel(a, b))
-    if rest is not None and degree < 3:  # coefficients above the active degree get exact zeros
-        d_rest = res["cpp"][3]
-        assert d_rest.shape == rest.shape and (d_rest[:, (degree + 1) ** 2 - 1:] == 0).all()
-        assert (d_rest[:, : (degree + 1) ** 2 - 1] != 0).any()
+    if degree < 3 and layout != "dc":  # coefficients above the active degree get exact zeros
+        d_sh = torch.cat([res["cpp"][2], res["cpp"][3]], 1) if rest is not None else res["cpp"][2]
+        used = (degree + 1) ** 2
+        assert d_sh.shape[1] == 16 and (d_sh[:, used:] == 0).all() and (d_sh[:, :used] != 0).any()
 
 
 @pytest.mark.parametrize("backend", ["torch", "cpp"])
@@ -215,3 +215,60 @@ def test_colour_at_lobe_stash_is_exact(ext, dtype):
         assert torch.equal(a, b)
     with pytest.raises(RuntimeError, match="stash"):
         ext.colour_at_backward(*args, 0, True, g, terms[:-1])
+
+
+def test_colour_at_thread_independent(ext):
+    sh, sb, means, campos = _inputs(5000, 16, torch.float32, seed=4)
+    dc, rest = sh[:, :1].detach().clone().requires_grad_(True), sh[:, 1:].detach().clone().requires_grad_(True)
+    outs = []
+    for nt in (1, 2):
+        ext.set_threads(nt)
+        outs.append(_run(lambda: colour_at(means, campos, dc, rest, 3, backend="cpp"), [means, dc, rest], 0)
+                    + _run(lambda: colour_at(means, campos, dc, None, 0, sb=sb, backend="cpp"), [means, dc, sb], 1))
+    ext.set_threads(0)
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("layout", ["split", "whole", "sb"])
+def test_colour_at_no_primitives(layout):
+    """An empty set: (0, 3) colours and gradients shaped like their inputs, as the reference."""
+    means = torch.zeros(0, 3, requires_grad=True)
+    campos = torch.zeros(3)
+    dc = torch.zeros(0, 16 if layout == "whole" else 1, 3, requires_grad=True)
+    rest = torch.zeros(0, 15, 3, requires_grad=True) if layout == "split" else None
+    sb = torch.zeros(0, 2, 6, requires_grad=True) if layout == "sb" else None
+    deg = 0 if layout == "sb" else 3
+    out = colour_at(means, campos, dc, rest, deg, sb=sb, backend="cpp")
+    assert out.shape == (0, 3)
+    inputs = [t for t in (means, dc, rest, sb) if t is not None]
+    for g, x in zip(torch.autograd.grad(out.sum(), inputs, allow_unused=True), inputs):
+        assert g is not None and g.shape == x.shape
+
+
+def test_colour_at_camera_gradient_goes_to_the_reference():
+    """The kernel has no gradient in campos: a campos that requires one is served by the
+    reference (as project_surfels does for the camera), so nothing is silently dropped."""
+    sh, _, means, campos = _inputs(50, 16, F64, seed=6)
+    campos = campos.clone().requires_grad_(True)
+    for be in ("cpp", "auto"):
+        out = colour_at(means, campos, sh, None, 3, backend=be)
+        g, = torch.autograd.grad(out.sum(), campos)
+        ref, = torch.autograd.grad(colour_at(means, campos, sh, None, 3, backend="torch").sum(), campos)
+        assert torch.equal(g, ref) and g.abs().max() > 0
+
+
+def test_colour_at_stashes_lobe_terms_only_for_a_backward(monkeypatch):
+    """The wrapper asks the forward for the lobe terms only when a backward will follow."""
+    from dpges.kernels import _colour_cpp
+
+    seen = []
+    orig = _colour_cpp._ColourAtFn.apply
+    monkeypatch.setattr(_colour_cpp._ColourAtFn, "apply", lambda *a: seen.append(a[-1]) or orig(*a))
+    sh, sb, means, campos = _inputs(20, 1, torch.float32, seed=7)
+    colour_at(means, campos, sh, None, 0, sb=sb, backend="cpp")
+    with torch.no_grad():
+        colour_at(means, campos, sh, None, 0, sb=sb, backend="cpp")
+    colour_at(means.detach(), campos, sh.detach(), None, 0, sb=sb.detach(), backend="cpp")
+    colour_at(means, campos, sh, None, 0, backend="cpp")  # SH colour: no lobes to keep
+    assert seen == [True, False, False, False]

@@ -184,3 +184,23 @@ def test_normal_consistency_thread_independent(ext):
     ext.set_threads(0)
     for a, b in zip(*outs):
         assert torch.equal(a, b)
+
+
+def test_normal_consistency_camera_gradient_and_no_grad(monkeypatch):
+    """A camera that requires grad is served by the reference (the kernel has no camera
+    gradient); under no_grad the kernel is not asked for the gradients."""
+    from dpges.kernels import _image_loss_cpp
+
+    depth, normal, weight, V, K = _normal_inputs(9, 11, F64, seed=2)
+    Vg = V.clone().requires_grad_(True)
+    loss = normal_consistency_from_depth(normal, depth, weight, Vg, K, backend="cpp")
+    g, = torch.autograd.grad(loss, Vg)
+    ref, = torch.autograd.grad(normal_consistency_from_depth(normal, depth, weight, Vg, K, backend="torch"), Vg)
+    assert torch.equal(g, ref) and g.abs().max() > 0
+    seen = []
+    orig = _image_loss_cpp._NormalConsistencyFn.apply
+    monkeypatch.setattr(_image_loss_cpp._NormalConsistencyFn, "apply", lambda *a: seen.append(a[-1]) or orig(*a))
+    normal_consistency_from_depth(normal, depth, weight, V, K, backend="cpp")
+    with torch.no_grad():
+        normal_consistency_from_depth(normal, depth, weight, V, K, backend="cpp")
+    assert seen == [True, False]

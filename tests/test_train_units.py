@@ -120,12 +120,16 @@ def test_param_store_step_same_bits_at_any_thread_count():
         g = torch.Generator().manual_seed(0)
         store = ParamStore({"g.means": torch.randn(50_001, 3, generator=g), "g.sh": torch.randn(4097, 4, 3, generator=g)},
                            {"g.means": 1e-2, "g.sh": 3e-3})
+        inside = []
+        adam_step = store.optimizer.step
+        store.optimizer.step = lambda *a, **k: inside.append(torch.get_num_threads()) or adam_step(*a, **k)
         with kernel_threads(n):
             for _ in range(3):
                 for name in ("g.means", "g.sh"):
                     store[name].grad = torch.randn(store[name].shape, generator=g)
                 store.step()
                 assert torch.get_num_threads() == 1
+        assert inside == [n] * 3  # the step itself ran on the kernels' threads
         results.append([store[k].detach().clone() for k in ("g.means", "g.sh")])
     for a, b in zip(*results):
         assert torch.equal(a, b)

@@ -50,13 +50,13 @@ def colour_cpp(ext, sh: Tensor, sb: Tensor | None, dirs: Tensor, degree: int, cl
 
 class _ColourAtFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, sh_dc, sh_rest, sb, campos, ext, degree, clamp):
+    def forward(ctx, means, sh_dc, sh_rest, sb, campos, ext, degree, clamp, stash):
         args = (means.contiguous(), campos.contiguous(), sh_dc.contiguous(),
                 sh_rest.contiguous() if sh_rest is not None else means.new_empty(0),
                 sb.contiguous() if sb is not None else means.new_empty(0))
         ctx.ext, ctx.opts, ctx.has = ext, (degree, clamp), (sh_rest is not None, sb is not None)
         # the spherical-beta lobe terms go to the backward instead of being evaluated twice
-        out, terms = ext.colour_at_forward(*args, degree, clamp, sb is not None and any(ctx.needs_input_grad[:4]))
+        out, terms = ext.colour_at_forward(*args, degree, clamp, stash)
         ctx.save_for_backward(*args, terms)
         return out
 
@@ -67,12 +67,17 @@ class _ColourAtFn(torch.autograd.Function):
         *args, terms = ctx.saved_tensors
         d_dc, d_rest, d_sb, d_means = ctx.ext.colour_at_backward(*args, degree, clamp, g.contiguous(), terms)
         has_rest, has_sb = ctx.has
-        return d_means, d_dc, (d_rest if has_rest else None), (d_sb if has_sb else None), None, None, None, None
+        return d_means, d_dc, (d_rest if has_rest else None), (d_sb if has_sb else None), None, None, None, None, None
 
 
 def colour_at_cpp(ext, means: Tensor, campos: Tensor, sh_dc: Tensor, sh_rest: Tensor | None, sb: Tensor | None,
                   degree: int, clamp: bool) -> Tensor:
     """(N,3) colours seen from ``campos`` (view directions computed inside; SH split into
     ``sh_dc`` and ``sh_rest``, or all in ``sh_dc`` when ``sh_rest`` is None); gradients in
-    means, sh_dc, sh_rest and sb."""
-    return _ColourAtFn.apply(means, sh_dc, sh_rest, sb, campos, ext, int(degree), bool(clamp or sb is not None))
+    means, sh_dc, sh_rest and sb (``campos`` is a constant: the caller sends a camera that needs a
+    gradient to the reference)."""
+    # Decided here: inside Function.forward grad mode is off and needs_input_grad ignores no_grad().
+    stash = sb is not None and torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (means, sh_dc, sh_rest, sb))
+    return _ColourAtFn.apply(means, sh_dc, sh_rest, sb, campos, ext, int(degree), bool(clamp or sb is not None),
+                             stash)

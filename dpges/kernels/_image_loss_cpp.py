@@ -51,8 +51,7 @@ def l1_ssim_cpp(ext, img: Tensor, gt: Tensor, window: Tensor) -> tuple[Tensor, T
 
 class _NormalConsistencyFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, normal, depth, weight, viewmat, K, ext):
-        want = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
+    def forward(ctx, normal, depth, weight, viewmat, K, ext, want):
         loss, g_n, g_d = ext.normal_consistency_forward(normal.contiguous(), depth.contiguous(),
                                                         weight.contiguous(), viewmat, K, want)
         ctx.save_for_backward(g_n, g_d)
@@ -62,10 +61,12 @@ class _NormalConsistencyFn(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):
         g_n, g_d = ctx.saved_tensors
-        return g_n * g, g_d * g, None, None, None, None
+        return g_n * g, g_d * g, None, None, None, None, None
 
 
 def normal_consistency_cpp(ext, normal: Tensor, depth: Tensor, weight: Tensor, viewmat: Tensor, K: Tensor) -> Tensor:
     """0-dim mean_x (1 - weight(x) normal(x) . V(depth)(x)) (the maths: ``csrc/image_loss.cpp``);
-    differentiable in ``normal`` and ``depth``, ``weight`` is a constant."""
-    return _NormalConsistencyFn.apply(normal, depth, weight, viewmat, K, ext)
+    differentiable in ``normal`` and ``depth``; ``weight`` and the camera are constants."""
+    # decided here: inside Function.forward grad mode is off and needs_input_grad ignores no_grad()
+    want = torch.is_grad_enabled() and (normal.requires_grad or depth.requires_grad)
+    return _NormalConsistencyFn.apply(normal, depth, weight, viewmat, K, ext, bool(want))

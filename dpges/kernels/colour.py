@@ -168,7 +168,8 @@ def colour_at(means: Tensor, campos: Tensor, sh_dc: Tensor, sh_rest: Tensor | No
         sb: (N,L,6) spherical-beta lobes, or None (SH colour).
         clamp: clamp the SH colour at 0 (always clamped with sb).
     Returns:
-        (N,3), differentiable in means (through the view direction), sh_dc, sh_rest and sb.
+        (N,3), differentiable in means (through the view direction), sh_dc, sh_rest and sb; a
+        ``campos`` that requires grad goes to the reference, which differentiates it.
     """
     check_tensor("means", means, (None, 3))
     check_tensor("campos", campos, (3,))
@@ -190,7 +191,7 @@ def colour_at(means: Tensor, campos: Tensor, sh_dc: Tensor, sh_rest: Tensor | No
     tensors += [(n, t) for n, t in (("sh_rest", sh_rest), ("sb", sb)) if t is not None]
     check_same(tensors)
     kind, ext = resolve_backend(backend, *(t for _, t in tensors), ext=EXT)
-    if kind == "cpp":
+    if kind == "cpp" and not campos.requires_grad:  # the kernel has no camera gradient (as projection's rule)
         return colour_at_cpp(ext, means, campos, sh_dc, sh_rest, sb, degree, clamp)
     sh = torch.cat([sh_dc, sh_rest], 1) if sh_rest is not None else sh_dc
     dirs = view_dirs(means, campos)

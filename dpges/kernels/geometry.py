@@ -79,18 +79,19 @@ def normal_consistency_from_depth(normal: Tensor, depth: Tensor, weight: Tensor,
         backend: auto | cpp | torch (``dpges.kernels._build.resolve_backend``).
     Returns:
         0-dim L = mean_x (1 - n(x) . (a(x) V(D)(x))), V = :func:`depth_to_normal` (0 on the
-        border), differentiable in ``normal`` and ``depth``.  The compiled kernel sums in double
-        per row, so its last bits differ from the reference's.
+        border), differentiable in ``normal`` and ``depth`` (and in the camera with the reference:
+        a camera that requires grad goes there, as in ``project_surfels``).  The compiled kernel sums in double per
+        row, so its last bits differ from the reference's.
     """
     check_tensor("depth", depth, (None, None))
     h, w = depth.shape
     check_tensor("normal", normal, (h, w, 3))
     check_tensor("weight", weight, (h, w))
     check_camera(viewmat, K, w, h)
-    check_same([("normal", normal), ("depth", depth), ("weight", weight)])
-    kind, ext = resolve_backend(backend, normal, depth, weight, ext=EXT)
+    check_same([("normal", normal), ("depth", depth), ("weight", weight), ("viewmat", viewmat), ("K", K)])
+    kind, ext = resolve_backend(backend, normal, depth, weight, viewmat, K, ext=EXT)
     weight = weight.detach()
-    if kind == "cpp":
+    if kind == "cpp" and not (viewmat.requires_grad or K.requires_grad):  # no camera gradient in the kernel
         return normal_consistency_cpp(ext, normal, depth, weight, viewmat.detach(), K.detach())
     dn = depth_to_normal(depth, viewmat, K) * weight[..., None]
     return (1.0 - (normal * dn).sum(-1)).mean()

@@ -22,18 +22,32 @@ constexpr int kLanes = 16;
 //: F.normalize's clamp of the norm (view directions)
 constexpr double kDirEps = 1e-12;
 
-// Where the SH coefficients of primitive n lie: coefficient 0 at dc + n * sdc, coefficient i >= 1
-// at rest + n * srest + 3 (i - 1) (channels innermost).  One (N, C, 3) tensor is dc = sh,
-// rest = sh + 3, both strides 3 C; separate DC (N, 1, 3) and rest (N, R, 3) leaves (what the
-// trainers optimise) need no concatenation.  P is const T (inputs) or T (their gradients).
+// Where the SH coefficients of primitive n lie (channels innermost; P is const T for inputs, T
+// for their gradients).  WholeSh: one (N, C, 3) tensor.  SplitSh: the trainers' DC (N, 1, 3) and
+// rest (N, R, 3) leaves, read in place (no concatenated copy).  The loops read a whole tensor
+// by rows (`kWhole`), as before the split existed.  Last bits against the build before colour_at
+// (b583aac), checked output for output (float32 / float64, degrees 0-3, SH and SB): colours and
+// coefficient gradients are identical; the direction gradient moves by 1-2 ulp at degree >= 2
+// (gcc's -ffp-contract=fast FMA contraction follows the shape of the whole loop, and no variant
+// tried kept both the forward's and the backward's bits).  Training uses colour_at only.
 template <typename P>
-struct ShView {
+struct WholeSh {
+    static constexpr bool kWhole = true;
+    P* sh;
+    int64_t count;  // C
+    P* row(int64_t n) const { return sh + n * count * 3; }
+    P& at(int64_t n, int i, int ch) const { return row(n)[3 * i + ch]; }
+};
+
+template <typename P>
+struct SplitSh {
+    static constexpr bool kWhole = false;
     P* dc;
-    int64_t sdc;
     P* rest;
-    int64_t srest;
-    int64_t count;  // coefficients per primitive (1 + R)
-    P& at(int64_t n, int i, int ch) const { return i == 0 ? dc[n * sdc + ch] : rest[n * srest + 3 * (i - 1) + ch]; }
+    int64_t count;  // 1 + R
+    P& at(int64_t n, int i, int ch) const {
+        return i == 0 ? dc[3 * n + ch] : rest[n * (count - 1) * 3 + 3 * (i - 1) + ch];
+    }
 };
 
 // Per (primitive, lobe) quantities of the spherical-beta colour, computed branch-free in SIMD
@@ -105,14 +119,20 @@ void sb_lobes(const T* sb, const T* dirs, int64_t N, int64_t L, bool grads, Lobe
 
 // Per primitive n: the SH basis Y, the SH colour c0 = 0.5 + sum_i Y_i k_i and the colour before
 // the final clamp, c = c0 (SH) or max(0, c0) + sum_l rho_l lobe_l (SB); shared by forward and backward.
-template <typename T>
-inline void colour_terms(int64_t n, int deg, const ShView<const T>& sh, bool has_sb, int64_t L, const T* dirs,
+template <typename T, typename Sh>
+inline void colour_terms(int64_t n, int deg, const Sh& sh, bool has_sb, int64_t L, const T* dirs,
                          const LobeTerms<T>& lt, T* Y, T* c0, T* c) {
     const int nb = (deg + 1) * (deg + 1);
     sh_basis<T>(deg, dirs[3 * n], dirs[3 * n + 1], dirs[3 * n + 2], Y);
     for (int ch = 0; ch < 3; ++ch) c0[ch] = T(0.5);
-    for (int i = 0; i < nb; ++i)
-        for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * sh.at(n, i, ch);
+    if constexpr (Sh::kWhole) {
+        const T* k = sh.row(n);
+        for (int i = 0; i < nb; ++i)
+            for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * k[3 * i + ch];
+    } else {
+        for (int i = 0; i < nb; ++i)
+            for (int ch = 0; ch < 3; ++ch) c0[ch] += Y[i] * sh.at(n, i, ch);
+    }
     for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch];
     if (!has_sb) return;
     for (int ch = 0; ch < 3; ++ch) c[ch] = c0[ch] > T(0) ? c0[ch] : T(0);
@@ -121,8 +141,8 @@ inline void colour_terms(int64_t n, int deg, const ShView<const T>& sh, bool has
 }
 
 // out (N,3) = SH colour (sb empty) or SB colour.
-template <typename T>
-void colour_forward_impl(const ShView<const T>& sh, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
+template <typename T, typename Sh>
+void colour_forward_impl(const Sh& sh, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
                          bool clamp, T* out, T* stash = nullptr) {
     LobeTerms<T> lt;
     if (sb) {  // with a stash, every term the backward needs (the same lane code: the same values)
@@ -137,9 +157,9 @@ void colour_forward_impl(const ShView<const T>& sh, const T* sb, int64_t L, cons
     }
 }
 
-template <typename T>
-void colour_backward_impl(const ShView<const T>& sh, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
-                          bool clamp, const T* g_out, const ShView<T>& d_sh, T* d_sb, T* d_dirs,
+template <typename T, typename Sh, typename DSh>
+void colour_backward_impl(const Sh& sh, const T* sb, int64_t L, const T* dirs, int64_t N, int deg,
+                          bool clamp, const T* g_out, const DSh& d_sh, T* d_sb, T* d_dirs,
                           T* stash = nullptr) {
     const int nb = (deg + 1) * (deg + 1);
     LobeTerms<T> lt;
@@ -191,15 +211,28 @@ void colour_backward_impl(const ShView<const T>& sh, const T* sb, int64_t L, con
                 if (c0[ch] < T(0)) g[ch] = T(0);
         }
         T a[kMaxCoeffs];
-        for (int i = 0; i < nb; ++i) {
-            a[i] = T(0);
-            for (int ch = 0; ch < 3; ++ch) {
-                d_sh.at(n, i, ch) = Y[i] * g[ch];
-                a[i] += g[ch] * sh.at(n, i, ch);
+        if constexpr (Sh::kWhole) {
+            const T* k = sh.row(n);
+            T* dk = d_sh.row(n);
+            for (int i = 0; i < nb; ++i) {
+                a[i] = T(0);
+                for (int ch = 0; ch < 3; ++ch) {
+                    dk[3 * i + ch] = Y[i] * g[ch];
+                    a[i] += g[ch] * k[3 * i + ch];
+                }
             }
+            for (int64_t i = 3 * nb; i < 3 * d_sh.count; ++i) dk[i] = T(0);
+        } else {
+            for (int i = 0; i < nb; ++i) {
+                a[i] = T(0);
+                for (int ch = 0; ch < 3; ++ch) {
+                    d_sh.at(n, i, ch) = Y[i] * g[ch];
+                    a[i] += g[ch] * sh.at(n, i, ch);
+                }
+            }
+            for (int i = nb; i < d_sh.count; ++i)
+                for (int ch = 0; ch < 3; ++ch) d_sh.at(n, i, ch) = T(0);
         }
-        for (int i = nb; i < d_sh.count; ++i)
-            for (int ch = 0; ch < 3; ++ch) d_sh.at(n, i, ch) = T(0);
         sh_basis_vjp<T>(deg, x, y, z, a, dd);
         for (int j = 0; j < 3; ++j) d_dirs[3 * n + j] = dd[j];
     }
@@ -220,8 +253,8 @@ void check_inputs(const Tensor& sh, const Tensor& sb, const Tensor& dirs, int64_
 }
 
 template <typename P>
-ShView<P> whole_sh(P* sh, int64_t C) {
-    return {sh, 3 * C, sh + 3, 3 * C, C};
+WholeSh<P> whole_sh(P* sh, int64_t C) {
+    return {sh, C};
 }
 
 Tensor colour_forward(Tensor sh, Tensor sb, Tensor dirs, int64_t deg, bool clamp) {
@@ -293,6 +326,10 @@ void dirs_to_means_impl(const T* dirs, const T* norms, const T* d_dirs, int64_t 
     });
 }
 
+// An absent sh_rest or sb is passed as a 1-D empty tensor: presence is the 3-D shape, so that a
+// present one may have 0 rows (an empty set of primitives).
+inline bool present(const Tensor& t) { return t.dim() == 3; }
+
 void check_at_inputs(const Tensor& means, const Tensor& campos, const Tensor& dc, const Tensor& rest, const Tensor& sb,
                      int64_t deg) {
     TORCH_CHECK(means.dim() == 2 && means.size(1) == 3 && means.is_contiguous(), "means must be contiguous (N, 3)");
@@ -302,25 +339,30 @@ void check_at_inputs(const Tensor& means, const Tensor& campos, const Tensor& dc
     TORCH_CHECK(dc.dim() == 3 && dc.size(0) == N && dc.size(2) == 3 && dc.is_contiguous() &&
                     dc.scalar_type() == means.scalar_type(),
                 "sh_dc must be contiguous (N, C, 3) of the means' dtype");
-    const bool has_rest = rest.numel() > 0;
-    const int64_t R = has_rest ? rest.size(1) : dc.size(1) - 1;  // coefficients after the first
+    const bool has_rest = present(rest);
+    TORCH_CHECK(has_rest || rest.numel() == 0, "sh_rest must be (N, R, 3) or empty");
+    const int64_t n_coeffs = has_rest ? 1 + rest.size(1) : dc.size(1);
     TORCH_CHECK(!has_rest || dc.size(1) == 1, "with sh_rest, sh_dc must be (N, 1, 3)");
     if (has_rest)
-        TORCH_CHECK(rest.dim() == 3 && rest.size(0) == N && rest.size(2) == 3 && rest.is_contiguous() &&
+        TORCH_CHECK(rest.size(0) == N && rest.size(2) == 3 && rest.is_contiguous() &&
                         rest.scalar_type() == means.scalar_type(),
                     "sh_rest must be contiguous (N, R, 3) of the means' dtype");
-    TORCH_CHECK(deg >= 0 && deg <= 3 && 1 + R >= (deg + 1) * (deg + 1), "SH degree 0..3 within sh_dc + sh_rest");
-    TORCH_CHECK(1 + R <= kMaxCoeffs, "at most 16 SH coefficients");
-    if (sb.numel() > 0)
-        TORCH_CHECK(sb.dim() == 3 && sb.size(2) == 6 && sb.size(0) == N && sb.is_contiguous() &&
-                        sb.scalar_type() == means.scalar_type(),
+    TORCH_CHECK(deg >= 0 && deg <= 3 && n_coeffs >= (deg + 1) * (deg + 1), "SH degree 0..3 within sh_dc + sh_rest");
+    TORCH_CHECK(n_coeffs <= kMaxCoeffs, "at most 16 SH coefficients");
+    TORCH_CHECK(present(sb) || sb.numel() == 0, "sb must be (N, L, 6) or empty");
+    if (present(sb))
+        TORCH_CHECK(sb.size(2) == 6 && sb.size(0) == N && sb.is_contiguous() && sb.scalar_type() == means.scalar_type(),
                     "sb must be contiguous (N, L, 6) of the means' dtype");
 }
 
-// sh_dc (N, 1, 3) + sh_rest (N, R, 3), or sh_dc alone holding all C coefficients (rest empty)
-template <typename P>
-ShView<P> split_sh(P* dc, int64_t C, P* rest, int64_t R) {
-    return rest != nullptr ? ShView<P>{dc, 3, rest, 3 * R, 1 + R} : whole_sh<P>(dc, C);
+// Runs f(view) with the coefficient view of the inputs: SplitSh for sh_dc + sh_rest, WholeSh for
+// sh_dc alone.
+template <typename P, typename F>
+void with_sh(P* dc, int64_t C, P* rest, bool has_rest, int64_t R, const F& f) {
+    if (has_rest)
+        f(SplitSh<P>{dc, rest, 1 + R});
+    else
+        f(whole_sh<P>(dc, C));
 }
 
 // colour_at_forward(means, campos, sh_dc, sh_rest, sb, degree, clamp, stash) -> [(N,3) colours, lobe
@@ -329,52 +371,59 @@ ShView<P> split_sh(P* dc, int64_t C, P* rest, int64_t R) {
 std::vector<Tensor> colour_at_forward(Tensor means, Tensor campos, Tensor dc, Tensor rest, Tensor sb, int64_t deg,
                                       bool clamp, bool stash) {
     check_at_inputs(means, campos, dc, rest, sb, deg);
-    const int64_t N = means.size(0), C = dc.size(1), R = rest.numel() > 0 ? rest.size(1) : 0;
-    const bool has_sb = sb.numel() > 0;
+    const bool has_rest = present(rest), has_sb = present(sb);
+    const int64_t N = means.size(0), C = dc.size(1), R = has_rest ? rest.size(1) : 0, L = has_sb ? sb.size(1) : 0;
     Tensor out = torch::empty({N, 3}, means.options());
-    Tensor terms = (stash && has_sb) ? torch::empty({LobeTerms<float>::kPerEntry * N * sb.size(1)}, means.options())
+    Tensor terms = (stash && has_sb) ? torch::empty({LobeTerms<float>::kPerEntry * N * L}, means.options())
                                      : torch::empty({0}, means.options());
     AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "colour_at_forward", [&] {
-        std::vector<scalar_t> dirs(3 * N), norms(N);
-        view_dirs_impl<scalar_t>(means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), N, dirs.data(), norms.data());
-        colour_forward_impl<scalar_t>(
-            split_sh<const scalar_t>(dc.data_ptr<scalar_t>(), C, R > 0 ? rest.data_ptr<scalar_t>() : nullptr, R),
-            has_sb ? sb.data_ptr<scalar_t>() : nullptr, has_sb ? sb.size(1) : 0, dirs.data(), N, int(deg), clamp,
-            out.data_ptr<scalar_t>(), terms.numel() > 0 ? terms.data_ptr<scalar_t>() : nullptr);
+        using T = scalar_t;
+        std::vector<T> dirs(3 * N), norms(N);
+        view_dirs_impl<T>(means.data_ptr<T>(), campos.data_ptr<T>(), N, dirs.data(), norms.data());
+        T* stash_p = (stash && has_sb) ? terms.data_ptr<T>() : nullptr;
+        with_sh<const T>(dc.data_ptr<T>(), C, has_rest ? rest.data_ptr<T>() : nullptr, has_rest, R, [&](const auto& v) {
+            colour_forward_impl<T>(v, has_sb ? sb.data_ptr<T>() : nullptr, L, dirs.data(), N, int(deg), clamp,
+                                   out.data_ptr<T>(), stash_p);
+        });
     });
     return {out, terms};
 }
 
 // colour_at_backward(means, campos, sh_dc, sh_rest, sb, degree, clamp, g_out, terms) -> [d_sh_dc,
-// d_sh_rest, d_sb, d_means] (d_sh_rest / d_sb empty when the input is); terms: the forward's stash,
-// or empty (recomputed; the same values)
+// d_sh_rest, d_sb, d_means] (d_sh_rest / d_sb empty when the input is absent); terms: the forward's
+// stash, or empty (recomputed; the same values)
 std::vector<Tensor> colour_at_backward(Tensor means, Tensor campos, Tensor dc, Tensor rest, Tensor sb, int64_t deg,
                                        bool clamp, Tensor g_out, Tensor terms) {
     check_at_inputs(means, campos, dc, rest, sb, deg);
-    const int64_t N = means.size(0), C = dc.size(1), R = rest.numel() > 0 ? rest.size(1) : 0;
+    const bool has_rest = present(rest), has_sb = present(sb);
+    const int64_t N = means.size(0), C = dc.size(1), R = has_rest ? rest.size(1) : 0, L = has_sb ? sb.size(1) : 0;
     TORCH_CHECK(g_out.sizes() == torch::IntArrayRef({N, 3}) && g_out.is_contiguous() &&
                     g_out.scalar_type() == means.scalar_type(),
                 "grad of the colours must be contiguous (N, 3) of the input dtype");
-    const bool has_sb = sb.numel() > 0;
     Tensor d_dc = torch::empty_like(dc), d_means = torch::empty_like(means);
-    Tensor d_rest = R > 0 ? torch::empty_like(rest) : torch::empty({0}, means.options());
+    Tensor d_rest = has_rest ? torch::empty_like(rest) : torch::empty({0}, means.options());
     Tensor d_sb = has_sb ? torch::empty_like(sb) : torch::empty({0}, means.options());
     const bool use_terms = has_sb && terms.numel() > 0;
     if (use_terms)
-        TORCH_CHECK(terms.numel() == LobeTerms<float>::kPerEntry * N * sb.size(1) && terms.is_contiguous() &&
+        TORCH_CHECK(terms.numel() == LobeTerms<float>::kPerEntry * N * L && terms.is_contiguous() &&
                         terms.scalar_type() == means.scalar_type(),
                     "terms must be colour_at_forward's stash of these inputs");
     AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "colour_at_backward", [&] {
-        std::vector<scalar_t> dirs(3 * N), norms(N), d_dirs(3 * N);
-        view_dirs_impl<scalar_t>(means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), N, dirs.data(), norms.data());
-        colour_backward_impl<scalar_t>(
-            split_sh<const scalar_t>(dc.data_ptr<scalar_t>(), C, R > 0 ? rest.data_ptr<scalar_t>() : nullptr, R),
-            has_sb ? sb.data_ptr<scalar_t>() : nullptr, has_sb ? sb.size(1) : 0, dirs.data(), N, int(deg), clamp,
-            g_out.data_ptr<scalar_t>(),
-            split_sh<scalar_t>(d_dc.data_ptr<scalar_t>(), C, R > 0 ? d_rest.data_ptr<scalar_t>() : nullptr, R),
-            has_sb ? d_sb.data_ptr<scalar_t>() : nullptr, d_dirs.data(),
-            use_terms ? terms.data_ptr<scalar_t>() : nullptr);
-        dirs_to_means_impl<scalar_t>(dirs.data(), norms.data(), d_dirs.data(), N, d_means.data_ptr<scalar_t>());
+        using T = scalar_t;
+        std::vector<T> dirs(3 * N), norms(N), d_dirs(3 * N);
+        view_dirs_impl<T>(means.data_ptr<T>(), campos.data_ptr<T>(), N, dirs.data(), norms.data());
+        T* d_rest_p = has_rest ? d_rest.data_ptr<T>() : nullptr;
+        T* terms_p = use_terms ? terms.data_ptr<T>() : nullptr;
+        auto run = [&](const auto& v, const auto& dv) {
+            colour_backward_impl<T>(v, has_sb ? sb.data_ptr<T>() : nullptr, L, dirs.data(), N, int(deg), clamp,
+                                    g_out.data_ptr<T>(), dv, has_sb ? d_sb.data_ptr<T>() : nullptr, d_dirs.data(),
+                                    terms_p);
+        };
+        if (has_rest)
+            run(SplitSh<const T>{dc.data_ptr<T>(), rest.data_ptr<T>(), 1 + R}, SplitSh<T>{d_dc.data_ptr<T>(), d_rest_p, 1 + R});
+        else
+            run(whole_sh<const T>(dc.data_ptr<T>(), C), whole_sh<T>(d_dc.data_ptr<T>(), C));
+        dirs_to_means_impl<T>(dirs.data(), norms.data(), d_dirs.data(), N, d_means.data_ptr<T>());
     });
     return {d_dc, d_rest, d_sb, d_means};
 }

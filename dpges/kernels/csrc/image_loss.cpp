@@ -214,8 +214,8 @@ Tensor l1_ssim_backward(Tensor x, Tensor y, Tensor dssim, double g_l1, double g_
 
 // ---- 2DGS normal consistency against the depth-derived normal (stage A's L_n) -----------------
 //
-// Reference: dpges/kernels/geometry.py::depth_to_normal and dpges/train/losses.py::
-// normal_consistency_loss (docs/METHOD.md §7).  Inputs: the rendered normal n (H, W, 3), the
+// Reference: dpges/kernels/geometry.py::normal_consistency_from_depth (backend "torch": its
+// depth_to_normal times the weight, then the mean; docs/METHOD.md §7).  Inputs: the rendered normal n (H, W, 3), the
 // surface depth D (H, W), a per-pixel weight a (H, W) (the detached alpha: a constant), the
 // world->camera [R | t] and intrinsics (fx, fy, cx, cy).  With the pixel ray r = ((i + 0.5 - cx) /
 // fx, (j + 0.5 - cy) / fy, 1) of pixel (row j, column i), its world point P = R^T (D r - t), and on
